@@ -1,17 +1,26 @@
-"""Loading a batch of 256 pairs × 64 steps: pplkit.load against numpy, h5py and Minari.
+"""Loading a batch of 256 pairs × 64 steps: pplkit.load in RAM and lazily against numpy, h5py and Minari.
 
 Builds a synthetic Meta-World-sized dataset (obs 39, act 4; 200 episodes × 500 steps,
 20,000 segments of 64, 10,000 sparse pairs; ``--quick``: 50 episodes, 5,000 segments),
-exports it with ``pplkit export hdf5`` (and ``minari`` when installed), then times one batch:
+exports it with ``pplkit export hdf5`` (plain and gzip; ``minari`` when installed), then
+times one batch (median of ``--reps``), warm page cache unless said:
 
 * numpy fancy indexing of in-RAM arrays (the reference: obs, actions, rewards of both sides);
-* ``pplkit.load(path).sample`` in RAM, and ``pplkit.load(path, lazy=True).sample`` from disk
-  (every batch key, policy labels included);
+* ``pplkit.load(path).sample`` in RAM, and ``pplkit.load(path, lazy=True).sample`` from disk:
+  every batch key (policy labels included), and ``fields=("obs", "act", "rew")`` (the
+  reference's arrays); the lazy mode memory-maps the uncompressed file;
+* the same lazy batch from the gzip export (HDF5 path: windows in file order, chunk cache);
 * one h5py slice per segment and array (the naive on-disk reader);
-* Minari ``iterate_episodes`` of the segments' episodes + slicing (Minari reads whole episodes).
+* Minari ``iterate_episodes`` of the segments' episodes + slicing (Minari reads whole episodes);
+* cold page cache: the file's pages dropped (``posix_fadvise(DONTNEED)``) before each lazy
+  batch; MB/s of batch data against the disk's sequential read of the same file, cold, in
+  this run;
+* ``ds.torch_loader(256)`` over the lazy dataset with 0, 1 and 2 DataLoader workers: batches/s.
 
-Bars (benchmarks/README.md, "Speed bars"): in-RAM ``sample`` within 3× of numpy; ≥ 20× faster than Minari. Also
-reported: the lazy mode's read rate and the resident memory each mode adds.
+Bars (benchmarks/README.md, "Speed bars"): in-RAM ``sample`` within 3× of numpy; lazy
+``sample`` (every key) within 3× of numpy and never slower than one h5py slice per segment;
+2 workers faster than 1; ≥ 20× faster than Minari. Also reported: the resident memory each
+mode adds.
 
     python -m benchmarks.bench_load [--quick]
 """
@@ -71,6 +80,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="50 episodes and 5,000 segments instead of 200 and 20,000")
     parser.add_argument("--reps", type=int, default=30)
+    parser.add_argument("--cold-reps", type=int, default=10)
+    parser.add_argument("--loader-batches", type=int, default=40)
+    parser.add_argument("--loader-rounds", type=int, default=5)
     args = parser.parse_args()
     episodes, segments = (50, 5_000) if args.quick else (200, 20_000)
 
@@ -82,9 +94,13 @@ def main() -> int:
         folder = Path(tmp)
         t0 = time.perf_counter()
         path, r, lb = build(folder, episodes, segments)
+        from pplkit.export import export_hdf5
+
+        gz_path = folder / "dataset-gzip.h5"
+        export_hdf5(folder / "labels.h5", gz_path, compression="gzip")
         print(f"dataset: {episodes} episodes × 500 steps, {segments} segments of {L}, {lb.n_pairs} pairs, "
-              f"obs {r.observations.shape[1]}, act {r.actions.shape[1]}; file {path.stat().st_size / 2**20:.0f} MiB "
-              f"(built in {time.perf_counter() - t0:.1f} s)")
+              f"obs {r.observations.shape[1]}, act {r.actions.shape[1]}; file {path.stat().st_size / 2**20:.0f} MiB, "
+              f"gzip {gz_path.stat().st_size / 2**20:.0f} MiB (built in {time.perf_counter() - t0:.1f} s)")
         rng = np.random.default_rng(0)
         step_index, pair_a, pair_b = lb.segment_step_index, lb.pair_a, lb.pair_b
         obs, act, rew = r.observations, r.actions, r.rewards
@@ -102,21 +118,28 @@ def main() -> int:
         lazy_mb = rss_mb() - base
         ram = pplkit.load(path)
         ram_mb = rss_mb() - base - lazy_mb
+        lazy_gz = pplkit.load(gz_path, lazy=True)
+        three = ("obs", "act", "rew")
 
         rows = {}
         rows["numpy fancy indexing, in RAM (reference)"] = timeit(numpy_batch, args.reps)
         rows["pplkit.load(path).sample, in RAM"] = timeit(lambda: ram.sample(B, rng), args.reps)
-        rows["pplkit.load(path, lazy=True).sample"] = timeit(lambda: lazy.sample(B, rng), args.reps)
+        rows["pplkit lazy sample, every key"] = timeit(lambda: lazy.sample(B, rng), args.reps)
+        rows["pplkit lazy sample, obs/act/rew"] = timeit(lambda: lazy.sample(B, rng, fields=three), args.reps)
+        rows["pplkit lazy sample, gzip file, every key"] = timeit(lambda: lazy_gz.sample(B, rng), max(5, args.reps // 3))
 
-        with h5py.File(path, "r") as f:
-            d_obs, d_act, d_rew = f["steps/observations"], f["steps/actions"], f["steps/rewards"]
+        rows["pplkit lazy sample, gzip file, obs/act/rew"] = timeit(lambda: lazy_gz.sample(B, rng, fields=three),
+                                                                   max(5, args.reps // 3))
+        for label, file in (("", path), (", gzip file", gz_path)):
+            with h5py.File(file, "r") as f:
+                d_obs, d_act, d_rew = f["steps/observations"], f["steps/actions"], f["steps/rewards"]
 
-            def h5py_per_segment() -> object:
-                p = rng.integers(0, len(pair_a), size=B)
-                starts = step_index[np.concatenate([pair_a[p], pair_b[p]])]
-                return [(d_obs[s:s + L], d_act[s:s + L], d_rew[s:s + L]) for s in starts.tolist()]
+                def h5py_per_segment(d_obs: object = d_obs, d_act: object = d_act, d_rew: object = d_rew) -> object:
+                    p = rng.integers(0, len(pair_a), size=B)
+                    starts = step_index[np.concatenate([pair_a[p], pair_b[p]])]
+                    return [(d_obs[s:s + L], d_act[s:s + L], d_rew[s:s + L]) for s in starts.tolist()]
 
-            rows["h5py, one slice per segment and array"] = timeit(h5py_per_segment, max(5, args.reps // 3))
+                rows[f"h5py, one slice per segment{label}, obs/act/rew"] = timeit(h5py_per_segment, max(5, args.reps // 3))
 
         minari_note = None
         try:
@@ -146,33 +169,127 @@ def main() -> int:
             rows["Minari iterate_episodes + slicing"] = timeit(minari_batch, 5)
 
         ref = rows["numpy fancy indexing, in RAM (reference)"]
-        print(f"\nbatch of {B} pairs × {L} steps (median of {args.reps} runs; minari of 5)")
+        print(f"\nbatch of {B} pairs × {L} steps, warm page cache (median of {args.reps} runs; gzip, h5py of "
+              f"{max(5, args.reps // 3)}, minari of 5)")
         print(f"{'reader':<44} {'ms / batch':>11} {'× numpy':>9}")
         for name, seconds in rows.items():
             print(f"{name:<44} {seconds * 1e3:>11.2f} {seconds / ref:>9.2f}")
         if minari_note:
             print(f"{'Minari iterate_episodes + slicing':<44} {'—':>11} {'—':>9}   ({minari_note})")
+        print(f"lazy arrays memory-mapped: {len(lazy.mapped_arrays)} of the on-disk arrays "
+              f"({', '.join(sorted(lazy.mapped_arrays))}); gzip file: {len(lazy_gz.mapped_arrays)}")
 
         payload = sum(v.nbytes for v in lazy.sample(B, 1).values())
-        lazy_s = rows["pplkit.load(path, lazy=True).sample"]
-        print(f"\nlazy mode: {payload / 2**20:.1f} MiB of batch arrays per batch, {payload / lazy_s / 2**20:.0f} MiB/s; "
+        lazy_s = rows["pplkit lazy sample, every key"]
+        print(f"\nlazy mode: {payload / 2**20:.1f} MiB of batch arrays per batch, {payload / lazy_s / 2**20:.0f} MiB/s warm; "
               f"resident memory added: lazy {lazy_mb:.0f} MiB, in RAM {ram_mb:.0f} MiB "
               f"(file {path.stat().st_size / 2**20:.0f} MiB)")
 
+        cold_s, seq_mb_s = cold_cache(path, args.cold_reps)
+        print(f"cold page cache (file dropped before each batch, median of {args.cold_reps}): lazy sample every key "
+              f"{cold_s * 1e3:.1f} ms = {payload / cold_s / 2**20:.0f} MiB/s of batch data; the disk reads the same file "
+              f"sequentially at {seq_mb_s:.0f} MiB/s cold ({payload / cold_s / 2**20 / seq_mb_s:.2f}× of it)")
+
+        worker_rates = loader_rates(lazy, args.loader_batches, args.loader_rounds)
+        gz_rates = loader_rates(lazy_gz, max(4, args.loader_batches // 5), args.loader_rounds)
+        print(f"\nds.torch_loader({B}), batches/s (median of {args.loader_rounds} alternating rounds; {os.cpu_count()} cores):")
+        print(f"{'file':<28}" + "".join(f"{f'{n} worker(s)':>13}" for n in worker_rates) + f"{'2 vs 1':>9}")
+        for name, rates in (("plain (memory-mapped)", worker_rates), ("gzip (HDF5 reads)", gz_rates)):
+            print(f"{name:<28}" + "".join(f"{v:>13.1f}" for v in rates.values()) + f"{rates[2] / rates[1]:>8.2f}×")
+
         ok = True
+
+        def bar(text: str, met: bool) -> None:
+            nonlocal ok
+            print(f"bar: {text} — {'met' if met else 'NOT met'}")
+            ok &= met
+
+        print()
         ratio = rows["pplkit.load(path).sample, in RAM"] / ref
-        print(f"\nbar: in-RAM sample within 3× of numpy: {ratio:.2f}× — {'met' if ratio <= 3 else 'NOT met'}")
-        ok &= ratio <= 3
+        bar(f"in-RAM sample within 3× of numpy: {ratio:.2f}×", ratio <= 3)
+        lazy_ratio = lazy_s / ref
+        bar(f"lazy sample (every key) within 3× of numpy: {lazy_ratio:.2f}×", lazy_ratio <= 3)
+        naive = rows["h5py, one slice per segment, obs/act/rew"]
+        same = rows["pplkit lazy sample, obs/act/rew"]
+        naive_gz = rows["h5py, one slice per segment, gzip file, obs/act/rew"]
+        same_gz = rows["pplkit lazy sample, gzip file, obs/act/rew"]
+        bar(f"lazy never slower than one h5py slice per segment (same file, same arrays): plain {naive / same:.1f}× faster "
+            f"(every key {naive / lazy_s:.1f}×), gzip {naive_gz / same_gz:.1f}× faster", same <= naive and same_gz <= naive_gz)
+        bar(f"2 DataLoader workers faster than 1: plain file {worker_rates[2] / worker_rates[1]:.2f}×, gzip file "
+            f"{gz_rates[2] / gz_rates[1]:.2f}×", worker_rates[2] > worker_rates[1] and gz_rates[2] > gz_rates[1])
         if "Minari iterate_episodes + slicing" in rows:
             speedup = rows["Minari iterate_episodes + slicing"] / rows["pplkit.load(path).sample, in RAM"]
             lazy_speedup = rows["Minari iterate_episodes + slicing"] / lazy_s
-            print(f"bar: ≥ 20× faster than Minari: in RAM {speedup:.0f}×, lazy {lazy_speedup:.0f}× — "
-                  f"{'met' if speedup >= 20 else 'NOT met'}")
-            ok &= speedup >= 20
+            bar(f"≥ 20× faster than Minari: in RAM {speedup:.0f}×, lazy {lazy_speedup:.0f}×", speedup >= 20)
         else:
             print(f"bar: ≥ 20× faster than Minari — not measured ({minari_note})")
         lazy.close()
+        lazy_gz.close()
     return 0 if ok else 1
+
+
+def drop_page_cache(path: Path) -> None:
+    """Ask the kernel to forget ``path``'s cached pages (they must not be mapped by this process)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    finally:
+        os.close(fd)
+
+
+def cold_cache(path: Path, reps: int) -> tuple[float, float]:
+    """(median seconds of a lazy batch with the file's pages dropped first, cold sequential MiB/s of the file)."""
+    import shutil
+
+    import pplkit
+
+    # A copy nobody has mapped: the kernel keeps mapped pages whatever it is advised.
+    copy = path.with_name("dataset-cold.h5")
+    shutil.copyfile(path, copy)
+    with open(copy, "rb+") as f:
+        os.fsync(f.fileno())  # dirty pages cannot be dropped
+    path = copy
+    times = []
+    for i in range(reps):
+        ds = pplkit.load(path, lazy=True)  # opening reads the small arrays; the batch's pages are dropped after
+        drop_page_cache(path)
+        t = time.perf_counter()
+        ds.sample(B, i)
+        times.append(time.perf_counter() - t)
+        ds.close()
+        del ds
+        gc.collect()
+    drop_page_cache(path)
+    t = time.perf_counter()
+    with open(path, "rb", buffering=0) as f:
+        while f.read(4 << 20):
+            pass
+    seq = path.stat().st_size / 2**20 / (time.perf_counter() - t)
+    return statistics.median(times), seq
+
+
+def loader_rates(ds: object, batches: int, rounds: int) -> dict[int, float]:
+    """Batches/s of ``ds.torch_loader(B, num_workers=n)`` for n = 0, 1, 2: median of alternating rounds."""
+    iterators = {}
+    for workers in (0, 1, 2):
+        loader = ds.torch_loader(B, num_workers=workers, drop_last=True, persistent_workers=workers > 0)
+
+        def forever(loader: object = loader) -> object:
+            while True:  # passes over the pairs, one after another
+                yield from loader
+
+        iterators[workers] = forever()
+        next(iterators[workers])  # workers started, first batch out
+    rates: dict[int, list[float]] = {n: [] for n in iterators}
+    for _ in range(rounds):
+        for workers, it in iterators.items():
+            t = time.perf_counter()
+            for _ in range(batches):
+                next(it)
+            rates[workers].append(batches / (time.perf_counter() - t))
+    for it in iterators.values():
+        it.close()
+    return {n: statistics.median(v) for n, v in rates.items()}
 
 
 if __name__ == "__main__":

@@ -10,8 +10,10 @@ read without any of the code that made it.
 A dataset file (``pplkit export hdf5``) keeps every recorded step once, flat, and refers to
 segments by the row of their first step; a batch of ``B`` pairs of ``L``-step segments is a
 gather of ``2B × L`` rows. :class:`PreferenceDataset` does that gather in RAM (default) or,
-with ``lazy=True``, from disk: the rows a batch needs are grouped into runs of HDF5 chunks,
-each run read with one slice (chunks sorted and read once per batch), then gathered.
+with ``lazy=True``, from disk through :class:`pplkit.storage.lazy_arrays.OnDiskArray`: an
+uncompressed array is memory-mapped read-only, so a batch reads only the pages its windows
+touch; a compressed one is read window by window in file order through HDF5's chunk cache.
+``fields`` restricts a batch to the per-step arrays a learner uses (the rest is never read).
 
 Batches are dicts of numpy arrays (``B`` pairs, ``L`` steps), keys as in :data:`BATCH_KEYS`.
 Label convention: ``label = 1`` means segment ``a`` is preferred, ``0`` ``b``, ``0.5`` a tie;
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +42,7 @@ from pplkit.storage.h5 import (
     resolve_dims,
 )
 from pplkit.storage.labels import LABEL_DEFINITIONS
+from pplkit.storage.lazy_arrays import OnDiskArray
 from pplkit.storage.schema import spec_for, specs_for_kind
 
 # key: (shape, dtype, meaning). Keys ending in _a have a _b twin for segment b.
@@ -67,43 +70,12 @@ _LABEL_FIELDS = {"log_prob": "policy_labels/log_prob", "dist_mean": "policy_labe
                  "dist_log_std": "policy_labels/dist_log_std"}
 # Arrays the lazy mode leaves on disk; everything else (per episode / segment / pair) is small.
 _ON_DISK_PREFIXES = ("steps/", "policy_labels/log_prob", "policy_labels/dist_")
-# Runs of needed chunks closer than this many chunks are read as one slice (one h5py call
-# costs about as much as reading a few small chunks).
-_MERGE_GAP_CHUNKS = 2
+# Batch fields: a field ``f`` gives keys ``f_a`` and ``f_b``; per-pair keys are always included.
+FIELDS: tuple[str, ...] = (*_STEP_FIELDS, *_LABEL_FIELDS)
 
 
 def _gather_windows_ram(array: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
     return array[starts[:, None] + np.arange(width)] if width > 1 else array[starts]
-
-
-def _gather_windows_disk(ds: h5py.Dataset, starts: np.ndarray, width: int) -> np.ndarray:
-    """Rows ``starts[i] … starts[i] + width − 1`` of ``ds``: ``(n, width, …)`` (``(n, …)`` if width 1).
-
-    Marks the HDF5 chunks the windows touch, merges them into runs of consecutive chunks,
-    reads each run with one slice and gathers from the concatenated runs. A window lies in
-    one run (its chunks are consecutive and all marked), so its rows are contiguous there.
-    """
-    n_rows = ds.shape[0]
-    c = int(ds.chunks[0]) if ds.chunks else 256
-    n_chunks = -(-n_rows // c)
-    lo, hi = starts // c, (starts + width - 1) // c
-    cover = np.zeros(n_chunks + 1, dtype=np.int64)
-    np.add.at(cover, lo, 1)
-    np.add.at(cover, hi + 1, -1)
-    needed = np.cumsum(cover[:-1]) > 0
-    idx = np.flatnonzero(needed)
-    gaps = np.diff(idx) - 1
-    breaks = np.flatnonzero(gaps > _MERGE_GAP_CHUNKS)
-    run_first = np.concatenate([idx[:1], idx[breaks + 1]])
-    run_last = np.concatenate([idx[breaks], idx[-1:]])
-    sizes = np.minimum((run_last + 1) * c, n_rows) - run_first * c
-    run_offset = np.cumsum(sizes) - sizes
-    buffer = np.empty((int(sizes.sum()), *ds.shape[1:]), dtype=ds.dtype)
-    for f, n, o in zip((run_first * c).tolist(), sizes.tolist(), run_offset.tolist()):
-        ds.read_direct(buffer, np.s_[f:f + n], np.s_[o:o + n])  # straight into one buffer: no concat copy
-    run = np.searchsorted(run_first, lo, side="right") - 1
-    base = run_offset[run] + starts - run_first[run] * c
-    return buffer[base[:, None] + np.arange(width)] if width > 1 else buffer[base]
 
 
 class PreferenceDataset:
@@ -122,6 +94,7 @@ class PreferenceDataset:
         self._cache_bytes = int(cache_bytes)
         self._file: h5py.File | None = None
         self._datasets: dict[str, h5py.Dataset] = {}
+        self._disk: dict[str, OnDiskArray] = {}
         self._pid: int | None = None
         with open_h5(self.path) as f:
             kind = read_attr(f, "kind")
@@ -240,10 +213,12 @@ class PreferenceDataset:
         """The open file of this process (reopened after a fork: h5py handles do not survive one)."""
         if self._file is None or self._pid != os.getpid():
             try:
-                self._file = h5py.File(self.path, "r", rdcc_nbytes=self._cache_bytes, rdcc_nslots=100_003)
+                # Decoded chunks are cached per array by OnDiskArray; HDF5's own cache stays small.
+                self._file = h5py.File(self.path, "r")
             except OSError as exc:
                 raise DatasetFileError(f"cannot reopen {self.path} ({exc})", "the file moved or was damaged after loading") from exc
             self._datasets = {}
+            self._disk = {}
             self._pid = os.getpid()
         return self._file
 
@@ -254,13 +229,28 @@ class PreferenceDataset:
             self._datasets[name] = f[name]
         return self._datasets[name]
 
+    def _on_disk(self, name: str) -> OnDiskArray:
+        """The lazy reader of array ``name`` in this process (memory map or HDF5; made once)."""
+        self._handle()
+        if name not in self._disk:
+            # cache_bytes is shared by the batch fields' arrays
+            self._disk[name] = OnDiskArray(self._dataset(name), self.path, self._cache_bytes // len(FIELDS))
+        return self._disk[name]
+
     def _windows(self, name: str, starts: np.ndarray, width: int) -> np.ndarray:
         if name in self._arrays:
             return _gather_windows_ram(self._arrays[name], starts, width)
         try:
-            return _gather_windows_disk(self._dataset(name), starts, width)
+            return self._on_disk(name).windows(starts, width)
         except (OSError, KeyError, ValueError) as exc:
             raise DatasetFileError(f"{self.path}: cannot read {name} ({exc})", "the file is damaged; run pplkit validate") from exc
+
+    @property
+    def mapped_arrays(self) -> list[str]:
+        """Arrays a lazy dataset reads through a memory map (uncompressed, laid out in order); the rest go through HDF5."""
+        if not self.lazy:
+            return []
+        return [n for n in self._shapes if n.startswith(_ON_DISK_PREFIXES) and self._on_disk(n).mapped]
 
     def _full(self, name: str) -> np.ndarray:
         if name in self._arrays:
@@ -274,11 +264,15 @@ class PreferenceDataset:
         state = self.__dict__.copy()
         state["_file"] = None  # never pickle an open HDF5 handle; each process opens its own
         state["_datasets"] = {}
+        state["_disk"] = {}
         state["_pid"] = None
         return state
 
     def close(self) -> None:
         """Close the file handle of lazy mode (in-RAM datasets hold none)."""
+        for array in self._disk.values():
+            array.close()
+        self._disk = {}
         if self._file is not None:
             self._file.close()
             self._file = None
@@ -426,8 +420,13 @@ class PreferenceDataset:
         return policies_frame(policies_from_arrays(self._arrays))
 
     # ---------------------------------------------------------------- batches
-    def get_batch(self, pairs: np.ndarray) -> dict[str, np.ndarray]:
-        """The batch of the given pair rows ``(B,)``: dict of arrays, keys in :data:`BATCH_KEYS`."""
+    def get_batch(self, pairs: np.ndarray, fields: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        """The batch of the given pair rows ``(B,)``: dict of arrays, keys in :data:`BATCH_KEYS`.
+
+        ``fields`` (names in :data:`FIELDS`, e.g. ``("obs", "act")``) limits the per-step and
+        policy-label keys to those; ``None`` gives all. Per-pair keys are always there.
+        """
+        wanted = self._fields(fields)
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1)
         M, B, L = len(self), len(pairs), self.segment_length
         if B and (pairs.min() < -M or pairs.max() >= M):
@@ -439,12 +438,14 @@ class PreferenceDataset:
         starts = self._arrays["segments/step_index"][segments].astype(np.int64)
         batch: dict[str, np.ndarray] = {}
         for key, name in _STEP_FIELDS.items():
-            both = self._windows(name, starts, L)
-            batch[f"{key}_a"], batch[f"{key}_b"] = both[:B], both[B:]
+            if key in wanted:
+                both = self._windows(name, starts, L)
+                batch[f"{key}_a"], batch[f"{key}_b"] = both[:B], both[B:]
         if self._has_policy_labels:
             for key, name in _LABEL_FIELDS.items():
-                both = self._windows(name, segments, 1)
-                batch[f"{key}_a"], batch[f"{key}_b"] = both[:B], both[B:]
+                if key in wanted:
+                    both = self._windows(name, segments, 1)
+                    batch[f"{key}_a"], batch[f"{key}_b"] = both[:B], both[B:]
         batch["segment_a"], batch["segment_b"] = a, b
         policy = self._arrays["segments/policy"][segments]
         batch["policy_a"], batch["policy_b"] = policy[:B], policy[B:]
@@ -457,6 +458,15 @@ class PreferenceDataset:
             batch["flip_probability"] = self._arrays["pairs/flip_probability"][pairs]
         return batch
 
+    def _fields(self, fields: Iterable[str] | None) -> set[str]:
+        if fields is None:
+            return set(FIELDS)
+        wanted = {fields} if isinstance(fields, str) else set(fields)
+        unknown = sorted(wanted - set(FIELDS))
+        if unknown:
+            raise PplkitError(f"unknown batch field {unknown[0]!r}", f"use some of {', '.join(FIELDS)}")
+        return wanted
+
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
         """Pair ``index`` as a dict of arrays without the batch dimension (``obs_a (L, obs_dim)`` …)."""
         if not isinstance(index, (int, np.integer)):
@@ -464,24 +474,64 @@ class PreferenceDataset:
         batch = self.get_batch(np.array([index]))
         return {k: v[0] for k, v in batch.items()}
 
-    def sample(self, batch_size: int, rng: np.random.Generator | int | None = None) -> dict[str, np.ndarray]:
+    def sample(self, batch_size: int, rng: np.random.Generator | int | None = None,
+               fields: Iterable[str] | None = None) -> dict[str, np.ndarray]:
         """``batch_size`` pairs drawn uniformly with replacement using ``rng`` (a Generator or a seed)."""
         if len(self) == 0:
             raise PplkitError(f"{self.path} holds no pairs", "re-label with pairs and re-export")
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        return self.get_batch(gen.integers(0, len(self), size=int(batch_size)))
+        return self.get_batch(gen.integers(0, len(self), size=int(batch_size)), fields)
 
     def iterate(self, batch_size: int, shuffle: bool = True, seed: int | None = None,
-                drop_last: bool = False) -> Iterator[dict[str, np.ndarray]]:
+                drop_last: bool = False, fields: Iterable[str] | None = None) -> Iterator[dict[str, np.ndarray]]:
         """One pass over all pairs in batches (shuffled with ``seed`` if ``shuffle``)."""
         order = np.random.default_rng(seed).permutation(len(self)) if shuffle else np.arange(len(self))
         stop = len(order) - (len(order) % batch_size if drop_last else 0)
         for i in range(0, stop, batch_size):
-            yield self.get_batch(order[i:i + batch_size])
+            yield self.get_batch(order[i:i + batch_size], fields)
 
-    def torch(self) -> Any:
-        """A ``torch.utils.data.Dataset`` of pairs (items: dicts of arrays, collated into tensors)."""
-        return __getattr__("TorchPairs")(self)
+    def torch(self, fields: Iterable[str] | None = None) -> Any:
+        """A ``torch.utils.data.Dataset`` of pairs: ``[i]`` one pair, ``[list]`` a whole batch (dicts of arrays)."""
+        return __getattr__("TorchPairs")(self, fields)
+
+    def torch_loader(self, batch_size: int, *, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
+                     sampler: Any = None, num_workers: int = 0, fields: Iterable[str] | None = None,
+                     **loader_kwargs: Any) -> Any:
+        """A ``torch.utils.data.DataLoader`` of whole batches (dicts of tensors, shapes as :data:`BATCH_KEYS`).
+
+        Each batch is one :meth:`get_batch` (one gather, not ``B`` item reads and a stack), made
+        in a worker when ``num_workers > 0``. Forked workers write each batch into a slot of a
+        shared-memory ring made before they start, and the loader copies it out (≈ 1 ms for
+        256 × 64 steps); other start methods send one packed array through the pipe. Torch's
+        own route, a fresh shared-memory segment and file descriptor per tensor, costs more
+        than the gather itself here and makes extra workers useless. ``sampler`` draws pair indices, e.g.
+        ``torch.utils.data.DistributedSampler(ds.torch())`` so each rank of a multi-GPU trainer
+        reads disjoint pairs (call its ``set_epoch`` each epoch); by default pairs are shuffled
+        with ``seed`` (a new order each pass) or taken in order. Other keyword arguments go to
+        the DataLoader (``pin_memory``, ``persistent_workers``, ``multiprocessing_context`` …).
+        """
+        import torch
+        from torch.utils.data import BatchSampler, RandomSampler, SequentialSampler
+
+        pairs = self.torch(fields)
+        if sampler is None:
+            sampler = RandomSampler(pairs, generator=torch.Generator().manual_seed(seed)) if shuffle else SequentialSampler(pairs)
+        packer: Any = None
+        if num_workers:
+            import multiprocessing
+
+            context = loader_kwargs.get("multiprocessing_context")
+            method = context if isinstance(context, str) else (context.get_start_method() if context is not None
+                                                                 else multiprocessing.get_start_method())
+            if method == "fork" and len(self):
+                _, slot_bytes = _layout(self.get_batch(np.zeros(int(batch_size), dtype=np.int64), fields))
+                prefetch = loader_kwargs.get("prefetch_factor") or 2
+                packer = _RingPacker(num_workers, prefetch + 2, slot_bytes)
+            else:
+                packer = _PipePacker()
+        return __getattr__("PairLoader")(pairs, packer, sampler=BatchSampler(sampler, int(batch_size), drop_last),
+                                         batch_size=None, num_workers=num_workers, collate_fn=packer or _tensors,
+                                         **loader_kwargs)
 
     # ---------------------------------------------------------------- whole data
     def transitions(self) -> dict[str, np.ndarray]:
@@ -554,30 +604,155 @@ def _torch_pairs_class() -> type:
         """Map-style torch dataset over a :class:`PreferenceDataset` (one pair per item).
 
         Works with ``DataLoader(..., num_workers=n)``: a lazy dataset reopens its file in
-        each worker process.
+        each worker process. Indexed with a list it returns the whole batch (what
+        :meth:`PreferenceDataset.torch_loader` uses, with a ``BatchSampler``).
         """
 
-        def __init__(self, dataset: PreferenceDataset) -> None:
+        def __init__(self, dataset: PreferenceDataset, fields: Iterable[str] | None = None) -> None:
             self.dataset = dataset
+            self.fields = None if fields is None else tuple(sorted(dataset._fields(fields)))
 
         def __len__(self) -> int:
             return len(self.dataset)
 
-        def __getitem__(self, index: int) -> dict[str, np.ndarray]:
-            return self.dataset[int(index)]
+        def __getitem__(self, index: int | Sequence[int]) -> dict[str, np.ndarray]:
+            if isinstance(index, (int, np.integer)):
+                return {k: v[0] for k, v in self.dataset.get_batch(np.array([int(index)]), self.fields).items()}
+            return self.dataset.get_batch(np.asarray(index, dtype=np.int64), self.fields)
+
+        def __getitems__(self, indices: Sequence[int]) -> list[dict[str, np.ndarray]]:
+            # DataLoader(batch_size=B) asks for a batch's items at once: one gather, then split.
+            batch = self.dataset.get_batch(np.asarray(indices, dtype=np.int64), self.fields)
+            return [{k: v[i] for k, v in batch.items()} for i in range(len(indices))]
 
     TorchPairs.__module__ = __name__
     TorchPairs.__qualname__ = "TorchPairs"
     return TorchPairs
 
 
+def _tensors(batch: dict[str, np.ndarray]) -> dict[str, Any]:
+    """A batch's arrays as tensors sharing their memory."""
+    import torch
+
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
+
+
+_ALIGN = 64
+Layout = tuple[tuple[str, str, tuple[int, ...], int], ...]
+
+
+def _layout(batch: dict[str, np.ndarray]) -> tuple[Layout, int]:
+    """Where each array of ``batch`` lies in one packed buffer: ``(key, dtype, shape, byte offset)``, total bytes."""
+    layout, total = [], 0
+    for key, value in batch.items():
+        layout.append((key, value.dtype.str, tuple(value.shape), total))
+        total += -(-value.nbytes // _ALIGN) * _ALIGN
+    return tuple(layout), total
+
+
+def _pack_into(flat: np.ndarray, batch: dict[str, np.ndarray], layout: Layout) -> None:
+    for (_, _, _, offset), value in zip(layout, batch.values()):
+        flat[offset:offset + value.nbytes] = np.ascontiguousarray(value).reshape(-1).view(np.uint8)
+
+
+def _unpack(flat: np.ndarray, layout: Layout) -> dict[str, Any]:
+    """Tensors viewing the arrays packed in ``flat``."""
+    import torch
+
+    out = {}
+    for key, dtype, shape, offset in layout:
+        dt = np.dtype(dtype)
+        n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+        out[key] = torch.from_numpy(flat[offset:offset + n].view(dt).reshape(shape))
+    return out
+
+
+class _PipePacker:
+    """Worker side (spawned workers): a batch as one uint8 array, which crosses the pipe as bytes."""
+
+    def __call__(self, batch: dict[str, np.ndarray]) -> tuple[np.ndarray, Layout]:
+        layout, total = _layout(batch)
+        flat = np.empty(total, dtype=np.uint8)
+        _pack_into(flat, batch, layout)
+        return flat, layout
+
+    def unpack(self, packed: tuple[np.ndarray, Layout]) -> dict[str, Any]:
+        return _unpack(*packed)
+
+
+class _RingPacker:
+    """Worker side (forked workers): a batch written into a slot of a shared ring; only (slot, layout) is sent.
+
+    The ring is anonymous shared memory mapped before the workers fork, so writing to it costs
+    no page faults after the first pass. Worker ``w`` cycles through its own ``slots_per_worker``
+    slots. The DataLoader keeps at most ``prefetch_factor`` batches of a worker in flight and
+    hands out a worker's next index only once its oldest batch is returned, so with
+    ``prefetch_factor + 2`` slots a slot is never rewritten before the loader has copied it out.
+    """
+
+    def __init__(self, workers: int, slots_per_worker: int, slot_bytes: int) -> None:
+        import mmap
+
+        self.slots_per_worker = slots_per_worker
+        self.slot_bytes = slot_bytes
+        self.ring = mmap.mmap(-1, workers * slots_per_worker * slot_bytes)  # MAP_SHARED | MAP_ANONYMOUS
+        self._count = 0
+
+    def _slot(self, slot: int) -> np.ndarray:
+        return np.frombuffer(self.ring, dtype=np.uint8, count=self.slot_bytes, offset=slot * self.slot_bytes)
+
+    def __call__(self, batch: dict[str, np.ndarray]) -> tuple[int, Layout]:
+        from torch.utils.data import get_worker_info
+
+        layout, total = _layout(batch)
+        if total > self.slot_bytes:
+            raise PplkitError(f"a batch of {total} bytes does not fit the loader's {self.slot_bytes}-byte slots")
+        info = get_worker_info()
+        slot = (0 if info is None else info.id) * self.slots_per_worker + self._count % self.slots_per_worker
+        self._count += 1
+        _pack_into(self._slot(slot), batch, layout)
+        return slot, layout
+
+    def unpack(self, packed: tuple[int, Layout]) -> dict[str, Any]:
+        slot, layout = packed
+        return _unpack(self._slot(slot).copy(), layout)  # a private copy: the slot is reused
+
+
+def _pair_loader_class() -> type:
+    import torch.utils.data
+
+    class PairLoader(torch.utils.data.DataLoader):
+        """The DataLoader of :meth:`PreferenceDataset.torch_loader`: batches as dicts of tensors.
+
+        With workers, each batch arrives packed (in a shared ring slot, or as one array) and
+        is unpacked here into tensors.
+        """
+
+        def __init__(self, dataset: Any, packer: Any, **kwargs: Any) -> None:
+            super().__init__(dataset, **kwargs)
+            self._packer = packer
+
+        def __iter__(self) -> Iterator[dict[str, Any]]:  # type: ignore[override]
+            batches = super().__iter__()
+            if self._packer is None:
+                yield from batches
+            else:
+                for packed in batches:
+                    yield self._packer.unpack(packed)
+
+    PairLoader.__module__ = __name__
+    PairLoader.__qualname__ = "PairLoader"
+    return PairLoader
+
+
 def __getattr__(name: str) -> Any:
     # TorchPairs subclasses torch's Dataset; build it on first use so importing pplkit does
     # not import torch, and keep it a module attribute so it pickles (spawned workers).
-    if name == "TorchPairs":
-        if "TorchPairs" not in globals():
-            globals()["TorchPairs"] = _torch_pairs_class()
-        return globals()["TorchPairs"]
+    makers = {"TorchPairs": _torch_pairs_class, "PairLoader": _pair_loader_class}
+    if name in makers:
+        if name not in globals():
+            globals()[name] = makers[name]()
+        return globals()[name]
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
@@ -585,7 +760,8 @@ def load(path: Path | str, lazy: bool = False, cache_bytes: int = 64 << 20) -> P
     """Open an exported dataset file (``pplkit export hdf5``) as a :class:`PreferenceDataset`.
 
     In RAM by default; ``lazy=True`` reads per-step arrays and policy labels from disk per
-    batch (``cache_bytes``: HDF5 chunk cache of the open file). Raises
+    batch (memory-mapped where the file is uncompressed; ``cache_bytes``: decoded chunks kept
+    per process for a compressed file, shared by its per-step and policy-label arrays). Raises
     :class:`~pplkit.errors.DatasetFileError` for anything that is not a valid dataset file.
     """
     return PreferenceDataset(path, lazy=lazy, cache_bytes=cache_bytes)

@@ -12,7 +12,8 @@ import pplkit
 import pplkit.loader
 from pplkit.errors import DatasetFileError, PplkitError
 from pplkit.export import export_hdf5
-from pplkit.loader import BATCH_KEYS, PreferenceDataset, _gather_windows_disk
+from pplkit.loader import BATCH_KEYS, FIELDS, PreferenceDataset
+from pplkit.storage.lazy_arrays import OnDiskArray
 from tests.fixtures_dataset import write_dataset_files
 
 # Episodes longer than the 256-row HDF5 chunks, so lazy reads span chunks and runs.
@@ -83,17 +84,64 @@ def test_round_trip_equals_the_source_arrays(exported, lazy):
     ds.close()
 
 
-def test_lazy_window_reads_match_numpy_across_chunks_and_gaps(tmp_path):
+def _write_layouts(path, data):
+    """``data`` stored four ways: contiguous, chunks in order, gzip chunks, chunks written last-first."""
+    with h5py.File(path, "w") as f:
+        f.create_dataset("contiguous", data=data)
+        f.create_dataset("in_order", data=data, chunks=(16, 3))
+        f.create_dataset("gzip", data=data, chunks=(16, 3), compression="gzip", shuffle=True)
+        ds = f.create_dataset("out_of_order", shape=data.shape, dtype=data.dtype, chunks=(16, 3))
+        for lo in range(992, -1, -16):  # the file then holds the last chunk first
+            ds[lo:lo + 16] = data[lo:lo + 16]
+        f.create_dataset("big_endian", data=data.astype(">f4"))  # contiguous, but not in this machine's byte order
+
+
+def test_lazy_window_reads_match_numpy_for_every_layout(tmp_path):
     rng = np.random.default_rng(0)
     data = rng.normal(size=(1000, 3)).astype(np.float32)
-    with h5py.File(tmp_path / "x.h5", "w") as f:
-        f.create_dataset("x", data=data, chunks=(16, 3))
+    _write_layouts(tmp_path / "x.h5", data)
+    mapped = {}
     with h5py.File(tmp_path / "x.h5", "r") as f:
-        for width in (1, 5, 16, 40):
-            starts = np.concatenate([[0, 1000 - width, 500], rng.integers(0, 1000 - width, size=30)])
-            got = _gather_windows_disk(f["x"], starts, width)
-            want = data[starts[:, None] + np.arange(width)] if width > 1 else data[starts]
-            np.testing.assert_array_equal(got, want)
+        for name in ("contiguous", "in_order", "gzip", "out_of_order", "big_endian"):
+            # A cache of 4 chunks (the least it keeps): later windows need chunks it has dropped.
+            array = OnDiskArray(f[name], tmp_path / "x.h5", cache_bytes=4 * 16 * 3 * 4)
+            mapped[name] = array.mapped
+            for width in (1, 5, 16, 40, 5, 1):
+                starts = np.concatenate([[0, 1000 - width, 500, 500], rng.integers(0, 1000 - width, size=30)])
+                got = array.windows(starts, width)
+                want = data[starts[:, None] + np.arange(width)] if width > 1 else data[starts]
+                assert type(got) is np.ndarray and got.dtype == f[name].dtype
+                np.testing.assert_array_equal(got, want, err_msg=f"{name} width {width}")
+                assert len(array._cache) <= 4
+            np.testing.assert_array_equal(array.rows(slice(990, 1000)), data[990:])
+            array.close()
+    # Only bytes that form one in-order run in the file, in native byte order, are memory-mapped.
+    assert mapped == {"contiguous": True, "in_order": True, "gzip": False, "out_of_order": False, "big_endian": False}
+
+
+def test_uncompressed_exports_are_mapped_and_compressed_ones_are_not(exported, tmp_path):
+    files, path = exported
+    lazy = pplkit.load(path, lazy=True)
+    assert set(lazy.mapped_arrays) >= {"steps/observations", "steps/actions", "steps/rewards", "policy_labels/log_prob"}
+    assert pplkit.load(path).mapped_arrays == []
+    export_hdf5(files.labels_path, tmp_path / "gz.h5", compression="gzip")
+    assert pplkit.load(tmp_path / "gz.h5", lazy=True).mapped_arrays == []
+
+
+def test_fields_limit_a_batch_to_the_arrays_asked_for(exported):
+    files, path = exported
+    pairs = np.array([3, 0, 7])
+    for lazy in (False, True):
+        ds = pplkit.load(path, lazy=lazy)
+        got = ds.get_batch(pairs, fields=("obs", "log_prob"))
+        want = expected_batch(files, pairs)
+        per_pair = {k for k in want if not k.startswith(tuple(f"{f}_" for f in FIELDS))}
+        assert set(got) == {"obs_a", "obs_b", "log_prob_a", "log_prob_b"} | per_pair
+        for key in got:
+            np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+        assert set(ds.sample(4, 0, fields="act")) == {"act_a", "act_b"} | per_pair
+        with pytest.raises(PplkitError, match="unknown batch field 'observations'"):
+            ds.sample(4, 0, fields=["observations"])
 
 
 def test_sample_is_deterministic_for_a_seeded_rng(exported):
@@ -139,6 +187,87 @@ def test_torch_dataloader_with_two_workers(exported, lazy):
     label = torch.cat([b["label"] for b in batches]).numpy()
     np.testing.assert_array_equal(label, files.labels.label)
     assert batches[0]["log_prob_b"].shape == (4, 64)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_torch_loader_gives_whole_batches_of_tensors(exported, workers):
+    import torch
+
+    files, path = exported
+    ds = pplkit.load(path, lazy=True)
+    loader = ds.torch_loader(4, shuffle=False, num_workers=workers)
+    batches = list(loader)
+    assert all(isinstance(v, torch.Tensor) for b in batches for v in b.values())
+    assert batches[0]["obs_a"].shape == (4, 64, 3) and batches[0]["label"].shape == (4,)
+    pairs = torch.cat([b["pair"] for b in batches]).numpy()
+    np.testing.assert_array_equal(pairs, np.arange(len(ds)))
+    want = expected_batch(files, pairs)
+    for key in ("obs_b", "act_a", "log_prob_b", "dist_mean_a", "label", "probability"):
+        np.testing.assert_array_equal(torch.cat([b[key] for b in batches]).numpy(), want[key], err_msg=key)
+    # Shuffled: a permutation of all pairs, the same for the same seed, a new one each pass.
+    loader = ds.torch_loader(5, seed=3, fields=("obs",))
+    first = torch.cat([b["pair"] for b in loader]).numpy()
+    second = torch.cat([b["pair"] for b in loader]).numpy()
+    again = torch.cat([b["pair"] for b in ds.torch_loader(5, seed=3)]).numpy()
+    assert sorted(first) == list(range(len(ds))) and np.array_equal(first, again) and not np.array_equal(first, second)
+    assert "act_a" not in next(iter(loader))
+
+
+@pytest.mark.parametrize("context", ["fork", "spawn"])
+def test_worker_batches_stay_intact_when_the_loader_reuses_its_buffers(exported, context):
+    import torch
+
+    files, path = exported
+    ds = pplkit.load(path, lazy=True)
+    # Batches of one pair: each worker writes many more batches than it has ring slots, and
+    # every batch is kept, so a slot rewritten too early or a shared view would show here.
+    loader = ds.torch_loader(1, shuffle=False, num_workers=2, multiprocessing_context=context)
+    assert type(loader._packer).__name__ == ("_RingPacker" if context == "fork" else "_PipePacker")
+    kept = list(loader)
+    assert len(kept) == len(ds) > 4 * 2 * 2
+    want = expected_batch(files, np.arange(len(ds)))
+    for key in ("obs_a", "act_b", "success_a", "timestep_b", "dist_log_std_b", "segment_a", "pair"):
+        got = torch.cat([b[key] for b in kept]).numpy()
+        assert got.dtype == want[key].dtype, key
+        np.testing.assert_array_equal(got, want[key], err_msg=key)
+
+
+def _distributed_rank(rank, world, init_file, path, out):
+    import torch.distributed as dist
+    from torch.utils.data import DistributedSampler
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    try:
+        ds = pplkit.load(path, lazy=True)
+        sampler = DistributedSampler(ds.torch(), num_replicas=world, rank=rank, shuffle=True, seed=0, drop_last=True)
+        seen = []
+        for epoch in (0, 1):
+            sampler.set_epoch(epoch)
+            seen.append(np.concatenate([b["pair"].numpy() for b in ds.torch_loader(3, sampler=sampler, num_workers=1)]))
+            first = next(iter(ds.torch_loader(3, sampler=sampler)))
+            np.testing.assert_array_equal(first["obs_a"].numpy(), ds.get_batch(first["pair"].numpy())["obs_a"])
+        everyone = [None] * world
+        dist.all_gather_object(everyone, [s.tolist() for s in seen])
+        if rank == 0:
+            np.save(out, np.array(everyone, dtype=np.int64))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_distributed_sampler_gives_each_rank_disjoint_pairs(exported, tmp_path):
+    import torch.multiprocessing as mp
+
+    _, path = exported
+    out = tmp_path / "seen.npy"
+    mp.spawn(_distributed_rank, args=(2, tmp_path / "init", path, out), nprocs=2, join=True)
+    seen = np.load(out)  # (rank, epoch, pairs)
+    M = len(pplkit.load(path))
+    assert seen.shape == (2, 2, M // 2)
+    for epoch in (0, 1):
+        a, b = seen[0, epoch], seen[1, epoch]
+        assert not set(a) & set(b)  # disjoint
+        assert len(set(a) | set(b)) == 2 * (M // 2)  # and together all pairs (drop_last: up to one left out)
+    assert not np.array_equal(seen[0, 0], seen[0, 1])  # set_epoch reshuffles
 
 
 @pytest.mark.parametrize("lazy", [False, True])

@@ -303,4 +303,7 @@ def test_file_attributes(tmp_path):
         assert f.attrs["command"] == "pplkit record --test"
         assert json.loads(f.attrs["env_description"])["env_id"] == "Pendulum-v1"
         assert f["steps/rewards"].attrs["sha256"] == array_sha256(r.rewards)
-        assert f["steps/observations"].chunks[0] == 5  # chunks of min(T, 256) rows
+        assert f["steps/observations"].chunks is None  # uncompressed: contiguous, so lazy readers can map it
+    write_rollouts(tmp_path / "z.h5", r, compression="gzip")
+    with h5py.File(tmp_path / "z.h5", "r") as f:
+        assert f["steps/observations"].chunks[0] == 5  # compressed: chunks of min(T, 256) rows

@@ -267,7 +267,8 @@ def write_h5(
     """Write a schema-v1 file of ``kind`` atomically; return its ``content_sha256``.
 
     ``arrays`` maps ``group/array`` to data; dict/list attribute values are stored as JSON.
-    Per-step arrays are chunked by :data:`STEP_CHUNK_ROWS` rows for random segment reads.
+    Uncompressed arrays are stored contiguous; with ``compression`` they are chunked (per-step
+    arrays by :data:`STEP_CHUNK_ROWS` rows) for random segment reads.
     """
     if kind not in FILE_KINDS:
         raise ValueError(f"unknown file kind {kind!r}")
@@ -306,14 +307,12 @@ def write_h5(
                 kwargs: dict[str, Any] = {}
                 if array.dtype == object:
                     kwargs["dtype"] = STR_DTYPE
-                if array.ndim >= 1 and array.shape[0] > 0 and array.dtype != object:
-                    rows = min(array.shape[0], chunk_rows(name, array))
-                    kwargs["chunks"] = (rows, *array.shape[1:]) if all(array.shape[1:]) else None
-                    if compression and kwargs["chunks"]:
-                        kwargs["compression"] = compression
-                        kwargs["shuffle"] = True
-                    if kwargs.get("chunks") is None:
-                        kwargs.pop("chunks")
+                # Uncompressed arrays are contiguous, so a lazy reader can map them (storage.lazy_arrays);
+                # compressed ones are chunked for random segment reads.
+                if compression and array.ndim >= 1 and array.shape[0] > 0 and array.dtype != object and all(array.shape[1:]):
+                    kwargs["chunks"] = (min(array.shape[0], chunk_rows(name, array)), *array.shape[1:])
+                    kwargs["compression"] = compression
+                    kwargs["shuffle"] = True
                 ds = f.create_dataset(name, data=array, **kwargs)
                 ds.attrs["sha256"] = checksums[name]
             for group, gattrs in (group_attrs or {}).items():
