@@ -9,7 +9,7 @@ PPLKIT := $(VENV)/bin/pplkit
 CONSTRAINTS := constraints.txt
 PYTEST_ARGS ?=
 
-.PHONY: demo test test-fast install install-test bench bench-learning bench-oracle lint clean
+.PHONY: demo test test-fast install install-test install-render bench bench-learning bench-oracle lint clean
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,17 @@ $(VENV)/.installed-test: $(VENV)/.installed
 install: $(VENV)/.installed
 
 install-test: $(VENV)/.installed-test
+
+# Software OpenGL (OSMesa) for rendering images from recorded states, from the system's packages
+# (MuJoCo's EGL backend needs a GPU driver). Without it the rendering tests skip and say why.
+install-render:
+	@if $(PYTHON) -c "import ctypes.util, sys; sys.exit(0 if ctypes.util.find_library('OSMesa') else 1)"; then \
+		echo "OSMesa is installed"; \
+	elif command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -q libosmesa6 >/dev/null && echo "installed libosmesa6"; \
+	else \
+		echo "install OSMesa yourself (Debian/Ubuntu: sudo apt-get install libosmesa6) to render images"; \
+	fi
 
 # The demo: a small PPL-style dataset from the shipped button-press-v3 oracle (no training).
 demo: install

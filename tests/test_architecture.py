@@ -23,20 +23,21 @@ ROOT = Path(__file__).resolve().parents[1]
 # the executor interface, sizes, data paths, the version).
 CORE = {"pplkit._version", "pplkit.errors", "pplkit.envs", "pplkit.sizes", "pplkit.executor", "pplkit.data",
         "pplkit.distributions", "pplkit.threads"}
-STAGE_PACKAGES = ("storage", "oracle", "record", "label", "export", "build", "teacher")
+STAGE_PACKAGES = ("storage", "oracle", "record", "render", "label", "export", "build", "teacher")
 ALLOWED: dict[str, set[str]] = {
     "core": {"core"},
     "storage": {"core", "storage"},
     "oracle": {"core", "storage", "oracle"},
     "record": {"core", "storage", "oracle", "record"},
+    "render": {"core", "storage", "record", "render"},
     "label": {"core", "storage", "oracle", "record", "label"},
     "export": {"core", "storage", "oracle", "record", "label", "export"},
     "loader": {"core", "storage", "loader"},
     "summary": {"core", "storage", "label", "summary"},
-    "build": {"core", "storage", "oracle", "record", "label", "export", "build"},
+    "build": {"core", "storage", "oracle", "record", "render", "label", "export", "build"},
     "teacher": {"core", "storage", "oracle", "record", "label", "teacher"},
     "root": {"core", "loader", "root"},
-    "cli": {"core", "storage", "oracle", "record", "label", "export", "loader", "summary", "build", "cli"},
+    "cli": {"core", "storage", "oracle", "record", "render", "label", "export", "loader", "summary", "build", "cli"},
 }
 # Third-party modules only one part may import: Ray stays behind the executor interface.
 ONLY_IN = {"ray": {"pplkit.build.ray_executor"}}

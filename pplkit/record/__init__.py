@@ -12,7 +12,8 @@
 Modules: :mod:`~pplkit.record.recorder` (the batched stepping loop, seeding, assembling the
 file), :mod:`~pplkit.record.policies` (one class per behaviour kind, with its log-density),
 :mod:`~pplkit.record.numpy_actor` (the SAC actor's forward in numpy),
-:mod:`~pplkit.record.journal` (the crash-safe per-episode journal behind ``--resume``).
+:mod:`~pplkit.record.journal` (the crash-safe per-episode journal behind ``--resume``),
+:mod:`~pplkit.record.sim_state` (a MuJoCo step's simulator state: capture and exact restore).
 Record never imports :mod:`pplkit.label`: labels are made from the file, not the loop.
 """
 
