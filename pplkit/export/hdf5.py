@@ -8,6 +8,9 @@ steps rather than per-pair copies: 20,000 overlapping 64-step segments over 100,
 would otherwise store 13× the steps (up to 64× where segments cover every window), dense
 pairs many times more, while a batch of pairs is still one fancy-index gather
 (``steps/observations[step_index[a][:, None] + arange(L)]``). See docs/EXPORT.md.
+
+The per-step arrays are copied from the rollouts file block by block (an on-disk source,
+hashed on the way), so exporting needs memory for the labels, not for the steps.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import json
 from pathlib import Path
 
 from pplkit.export.reference import source_reference_scores
-from pplkit.export.source import ExportResult, load_source
+from pplkit.export.source import ExportResult, ExportSource, load_source
 from pplkit.storage.atomic import claim_output, refuse_output_onto_inputs
 from pplkit.storage.h5 import write_h5
 
@@ -51,7 +54,16 @@ def export_hdf5(
 def _export_hdf5(labels: Path | str, out: Path | str, rollouts: Path | str | None, reference_episodes: int | None,
                  reference_seed: int, compression: str | None, command: str | None, oracle: Path | str | None = None,
                  oracle_policy: str = "oracle") -> ExportResult:
-    src = load_source(labels, rollouts)
+    src = load_source(labels, rollouts, lazy=True)
+    try:
+        return _write_dataset(src, out, reference_episodes, reference_seed, compression, command, oracle, oracle_policy)
+    finally:
+        src.rollouts.close()
+
+
+def _write_dataset(src: ExportSource, out: Path | str, reference_episodes: int | None, reference_seed: int,
+                   compression: str | None, command: str | None, oracle: Path | str | None,
+                   oracle_policy: str) -> ExportResult:
     refuse_output_onto_inputs(out, {"the rollouts file the labels were made from": src.rollouts_path})
     r, lb = src.rollouts, src.labels
     ref = source_reference_scores(src, episodes=reference_episodes, seed=reference_seed, oracle=oracle,

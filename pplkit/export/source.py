@@ -5,7 +5,9 @@ A labels file refers to its rollouts file by ``provenance["rollouts"]["path"]`` 
 written, then beside the labels file), recomputes the rollouts' content checksum from their
 arrays and refuses a file whose checksum differs: labels index steps by row, so labels on
 the wrong rollouts would silently pair the wrong steps. An exported ``dataset`` file is a
-source too (it holds both, already checked).
+source too (it holds both, already checked). With ``lazy=True`` the per-step arrays stay on
+disk (:class:`pplkit.storage.views.DiskArray`) and are hashed block by block: what
+``pplkit export hdf5`` uses to copy them into the dataset file in bounded memory.
 """
 
 from __future__ import annotations
@@ -18,10 +20,11 @@ from typing import Any
 import numpy as np
 
 from pplkit.errors import DatasetFileError, PplkitError
-from pplkit.storage.checksums import array_sha256, content_sha256
+from pplkit.storage.checksums import ArrayHasher, array_sha256, content_sha256
 from pplkit.storage.h5 import open_h5, read_arrays, read_attr
 from pplkit.storage.labels import Labels, read_labels
 from pplkit.storage.rollouts import Rollouts, check_rollouts, read_rollouts
+from pplkit.storage.views import DiskArray, gather
 
 
 @dataclasses.dataclass
@@ -71,7 +74,7 @@ def next_observations(r: Rollouts, rows: np.ndarray) -> np.ndarray:
     episode = np.asarray(r.episode, dtype=np.int64)[rows]
     last = np.asarray(r.timestep, dtype=np.int64)[rows] == np.asarray(r.episode_length, dtype=np.int64)[episode] - 1
     nxt = np.minimum(rows + 1, r.n_steps - 1)
-    out = np.asarray(r.observations)[nxt]
+    out = gather(r.observations, nxt)
     out[last] = np.asarray(r.final_observation)[episode[last]]
     return out
 
@@ -96,10 +99,24 @@ def _find_rollouts(recorded: str, labels_path: Path) -> Path | None:
     return None
 
 
-def read_verified_rollouts(path: Path, expected_sha256: str | None, labels_path: Path) -> tuple[Rollouts, str]:
-    """Read a rollouts file, recompute its content checksum and compare it with ``expected_sha256``."""
-    arrays, attrs = read_arrays(path, kinds=("rollouts",))
-    digest = content_sha256({name: array_sha256(a) for name, a in arrays.items()})
+def stored_array_sha256(array: np.ndarray | DiskArray) -> str:
+    """:func:`~pplkit.storage.checksums.array_sha256` of an array, in blocks for an on-disk view."""
+    if not isinstance(array, DiskArray):
+        return array_sha256(array)
+    hasher = ArrayHasher(array.shape, array.dtype)
+    for block in array.blocks():
+        hasher.update(block)
+    return hasher.hexdigest()
+
+
+def read_verified_rollouts(path: Path, expected_sha256: str | None, labels_path: Path, *,
+                           lazy: bool = False) -> tuple[Rollouts, str]:
+    """Read a rollouts file, recompute its content checksum and compare it with ``expected_sha256``.
+
+    ``lazy``: per-step arrays stay on disk (hashed in blocks); see :func:`read_rollouts`.
+    """
+    arrays, attrs = read_arrays(path, kinds=("rollouts",), lazy=("steps/",) if lazy else ())
+    digest = content_sha256({name: stored_array_sha256(a) for name, a in arrays.items()})
     stored = attrs.get("content_sha256")
     if stored is not None and stored != digest:
         raise DatasetFileError(
@@ -146,11 +163,12 @@ def check_match(rollouts: Rollouts, labels: Labels, labels_path: Path, rollouts_
         )
 
 
-def load_source(path: Path | str, rollouts: Path | str | None = None) -> ExportSource:
+def load_source(path: Path | str, rollouts: Path | str | None = None, *, lazy: bool = False) -> ExportSource:
     """Labels (or a dataset file) and the verified rollouts behind them.
 
     ``rollouts`` overrides the path recorded in the labels' provenance; its content checksum
-    must still equal the recorded ``provenance["rollouts"]["content_sha256"]``.
+    must still equal the recorded ``provenance["rollouts"]["content_sha256"]``. ``lazy``:
+    the rollouts' per-step arrays stay on disk (close them with ``source.rollouts.close()``).
     """
     path = Path(path)
     with open_h5(path) as f:
@@ -163,7 +181,7 @@ def load_source(path: Path | str, rollouts: Path | str | None = None) -> ExportS
             "run pplkit label on it first and export the labels file",
         )
     if kind == "dataset":
-        r = read_rollouts(path)
+        r = read_rollouts(path, lazy=lazy)
         lb = read_labels(path)
         check_match(r, lb, path, path)
         ref = None
@@ -198,7 +216,7 @@ def load_source(path: Path | str, rollouts: Path | str | None = None) -> ExportS
                 "pass the rollouts file with --rollouts PATH",
             )
         rpath = found
-    r, rdigest = read_verified_rollouts(rpath, digest, path)
+    r, rdigest = read_verified_rollouts(rpath, digest, path, lazy=lazy)
     check_match(r, lb, path, rpath)
     return ExportSource(r, lb, path, rpath, rdigest, labels_sha, None)
 

@@ -1,6 +1,7 @@
 """``pplkit label``: rollouts + oracle → segments, pairs, scores, preference and policy labels.
 
-:func:`label_rollouts` reads a rollouts file, samples segments (:mod:`pplkit.label.segments`),
+:func:`label_rollouts` opens a rollouts file (its per-step arrays as on-disk views, read by
+the rows the passes need: memory does not grow with the file's steps), samples segments (:mod:`pplkit.label.segments`),
 scores them (:mod:`pplkit.label.scores`, one shared per-step critic pass), labels the pairs
 (:mod:`pplkit.label.preferences`), attaches policy labels if asked, and writes a labels file
 atomically with full provenance. Every user mistake is found before the critic pass and
@@ -441,9 +442,13 @@ def label_rollouts(
     # Hold the output for the whole run: a second labeller of the same --out fails now, not
     # after its critic pass, and never races the first one's write.
     with claim_output(out):
-        rollouts = read_rollouts(rollouts_path)
-        labels = build_labels(rollouts, oracle, config, rollouts_path=str(rollouts_path.resolve()), progress=progress,
-                              executor=executor)
+        # per-step arrays stay on disk: the critic pass reads the rows of covered steps in slabs
+        rollouts = read_rollouts(rollouts_path, lazy=True)
+        try:
+            labels = build_labels(rollouts, oracle, config, rollouts_path=str(rollouts_path.resolve()), progress=progress,
+                                  executor=executor)
+        finally:
+            rollouts.close()
         digest = write_labels(out, labels, compression=config.compression, command=command)
     labels.attrs["content_sha256"] = digest
     labels.attrs["path"] = str(out)

@@ -54,6 +54,7 @@ from pplkit.errors import PplkitError
 from pplkit.label.scores import StepNoise
 from pplkit.label.segments import Segments
 from pplkit.storage.labels import POLICY_LABEL_MODES, PolicyLabels
+from pplkit.storage.views import gather
 
 LABEL_MODELS = ("deterministic", "bradley-terry")
 # Random-stream id of the policy-label noise under the user's seed (SeedSequence([seed, 6, page])).
@@ -305,7 +306,7 @@ def make_policy_labels(
             dist_log_std=nan.copy(),
             mode="pseudo",
         )
-    log_prob = np.asarray(rollouts.log_prob, dtype=np.float32)[rows]
+    log_prob = gather(rollouts.log_prob, rows, np.float32)
     missing = ~np.isfinite(log_prob).all(axis=1)
     if missing.any():
         bad = sorted({rollouts.policies[int(p)].id for p in policy[missing]})
@@ -315,8 +316,8 @@ def make_policy_labels(
             f"{', '.join(map(repr, bad))} ({'/'.join(kinds)}) have none (NaN)",
             "use --policy-labels pseudo for data without log-probs, or leave those policies out with --policies",
         )
-    dist_mean = np.asarray(rollouts.dist_mean, dtype=np.float32)[rows]
-    dist_log_std = np.asarray(rollouts.dist_log_std, dtype=np.float32)[rows]
+    dist_mean = gather(rollouts.dist_mean, rows, np.float32)  # only the segments' rows of an on-disk array
+    dist_log_std = gather(rollouts.dist_log_std, rows, np.float32)
     if mode == "true":
         return PolicyLabels(policy=policy, log_prob=log_prob, dist_mean=dist_mean, dist_log_std=dist_log_std, mode="true")
     assert seed is not None and noise_sigma is not None

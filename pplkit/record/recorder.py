@@ -21,6 +21,11 @@ of an ``executor``) and journaled here with the arrays of a recording in one pro
 Crash safety. With an output path, each finished episode goes to the journal
 (:mod:`pplkit.record.journal`); ``resume=True`` continues after the last complete episodes, and the
 output file is assembled atomically from the journal at the end.
+
+Memory. With an output path nothing grows with the number of episodes beyond the
+per-episode table: the journal's chunks are streamed into the file in order, a few
+megabytes at a time (:class:`pplkit.storage.h5.RowBlocks`), and the result's rollouts are
+an on-disk view of the written file (``read_rollouts(out, lazy=True)``).
 """
 
 from __future__ import annotations
@@ -50,7 +55,8 @@ from pplkit.record.policies import (
     make_policy,
 )
 from pplkit.storage.atomic import check_output_path
-from pplkit.storage.rollouts import POLICY_KINDS, PolicyRecord, Rollouts, write_rollouts
+from pplkit.storage.h5 import RowBlocks
+from pplkit.storage.rollouts import POLICY_KINDS, PolicyRecord, Rollouts, read_rollouts, write_rollouts
 from pplkit.threads import torch_threads
 
 NOISE_BLOCK = 256  # noise rows drawn per call from an episode's generator (fixed: part of the stream)
@@ -401,6 +407,7 @@ def _check_inputs(episodes: int | None, steps: int | None, num_envs: int, seed: 
 
 
 BYTES_PER_ENV = {"metaworld": 40 << 20, "gymnasium": 1 << 20}  # a Meta-World env (MuJoCo model and data) ≈ 40 MB
+EPISODE_ROW_BYTES = 1024  # one episode's row of the in-memory episode table (Python objects), besides its observations
 
 
 def _check_sizes(desc: EnvDescription, behaviours: Sequence[Behaviour], episodes: int | None, steps: int | None,
@@ -415,8 +422,11 @@ def _check_sizes(desc: EnvDescription, behaviours: Sequence[Behaviour], episodes
     needed = float(len(behaviours)) * per_policy * row
     what = f"recording {len(behaviours)} × {episodes if episodes is not None else steps} {'episodes' if episodes is not None else 'steps'}"
     hint = "record fewer episodes (or steps) per call, or set --max-episode-steps"
-    check_memory(what, 2 * needed, hint)  # the episodes, then the file's arrays assembled from them
-    if out is not None:
+    if out is None:
+        check_memory(what, 2 * needed, hint)  # the episodes, then the arrays assembled from them
+    else:  # journaled on disk, then streamed into the file: in memory only the per-episode table
+        n_episodes = float(len(behaviours)) * (episodes if episodes is not None else per_policy // horizon + 1)
+        check_memory(what, n_episodes * (EPISODE_ROW_BYTES + 8 * obs_dim), hint)
         check_disk(what, needed, out.parent, hint)
     check_memory(f"stepping {num_envs} environments together", float(num_envs) * BYTES_PER_ENV.get(desc.source, 1 << 20),
                  "pass a smaller --num-envs (8 is plenty on a few cores)")
@@ -481,18 +491,20 @@ class _Store:
         self.spec = spec
         self.memory: dict[tuple[int, int], dict[str, np.ndarray]] = {}
 
-    def done(self, n_policies: int) -> tuple[list[dict[int, int]], list[dict[int, bool]]]:
-        """Lengths and success flags of the journaled episodes, per policy row (resume)."""
+    def done(self, n_policies: int) -> tuple[list[dict[int, int]], list[dict[int, bool]], dict[tuple[int, int], dict[str, np.ndarray]]]:
+        """Lengths, success flags and episode-table rows (:data:`EPISODE_KEYS`) of the journaled episodes (resume)."""
         lengths: list[dict[int, int]] = [{} for _ in range(n_policies)]
         success: list[dict[int, bool]] = [{} for _ in range(n_policies)]
+        table: dict[tuple[int, int], dict[str, np.ndarray]] = {}
         if self.journal is None:
-            return lengths, success
+            return lengths, success, table
         for (p, k), path in sorted(self.journal.completed().items()):
             arrays = self.journal.load(path, self.spec) if p < n_policies else None
             if arrays is not None:  # an unreadable chunk was dropped: recorded again
                 lengths[p][k] = int(arrays["length"])
                 success[p][k] = bool(arrays["episode_success"])
-        return lengths, success
+                table[(p, k)] = {key: arrays[key] for key in EPISODE_KEYS}
+        return lengths, success, table
 
     def put(self, p: int, k: int, arrays: dict[str, np.ndarray]) -> None:
         """Keep episode ``k`` of policy row ``p``."""
@@ -531,7 +543,8 @@ class _Recorder:
         self.act_dim = int(first_env.action_space.shape[0])
         self.envs: list[gym.Env | None] = [first_env] + [None] * (num_envs - 1)
         self.slots: list[_Slot | None] = [None] * num_envs
-        self.lengths, self.success = store.done(len(behaviours))
+        # per episode (policy row, index): its EPISODE_KEYS, what the file's episode table needs
+        self.lengths, self.success, self.episode_table = store.done(len(behaviours))
         self.resumed = sum(len(d) for d in self.lengths)
         self.episodes_done = self.resumed
         self.steps_done = sum(sum(d.values()) for d in self.lengths)
@@ -692,6 +705,7 @@ class _Recorder:
         if k not in self.lengths[p]:
             self.episodes_done += 1
         self.store.put(p, k, arrays)
+        self.episode_table[(p, k)] = {key: arrays[key] for key in EPISODE_KEYS}
         self.lengths[p][k] = int(arrays["length"])
         self.success[p][k] = bool(arrays["episode_success"])
         return self.lengths[p][k]
@@ -780,18 +794,25 @@ def record_rollouts(
             recorder.run()
         else:
             recorder.run_units(executor)
-        rollouts = _assemble(recorder.order(), store.get, behaviours, desc, first_env, obs_dim)
         content = None
-        if out_path is not None:
+        if out_path is None:
+            rollouts = _assemble(recorder.order(), store.get, behaviours, desc, first_env, obs_dim)
+            stats = _stats(rollouts, behaviours)
+        else:
+            streamed = _assemble(recorder.order(), store.get, behaviours, desc, first_env, obs_dim,
+                                 table=recorder.episode_table)
             try:
-                content = write_rollouts(out_path, rollouts, compression=compression, command=command,
+                content = write_rollouts(out_path, streamed, compression=compression, command=command,
                                          extra_attrs={"record_config": manifest["args"], "log_prob_units": LOG_PROB_UNITS})
             except PplkitError as exc:  # full disk: the journal holds every episode, --resume only writes the file
                 raise PplkitError(exc.what, f"{exc.hint or 'free disk space'}; the recorded episodes are kept in "
                                   f"{journal.folder}: rerun the same command with --resume to write the file") from exc
             journal.remove()
+            rollouts = read_rollouts(out_path, lazy=True)
+            stats = _stats(rollouts, behaviours)
+            rollouts.close()  # reopened on the first read
 
-    return RecordResult(rollouts, out_path, content, _stats(rollouts, behaviours), recorder.resumed,
+    return RecordResult(rollouts, out_path, content, stats, recorder.resumed,
                         recorder.recorded_steps, recorder.loop_seconds, time.perf_counter() - t_start,
                         recorder.loop_cpu_seconds)
 
@@ -813,32 +834,63 @@ def record_chunk(desc: EnvDescription, behaviour: Behaviour, first: int, stop: i
     return {k: arrays for (_, k), arrays in sorted(store.memory.items())}
 
 
+# Per-episode scalars of a journal chunk, kept in memory while recording (the episode table).
+EPISODE_KEYS = ("seed", "return", "episode_success", "terminated", "truncated", "final_observation", "goal", "length")
+STEP_KEYS = ("observations", "actions", "rewards", "terminations", "truncations", "success", "log_prob", "dist_mean",
+             "dist_log_std")
+
+
 def _assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, np.ndarray]], behaviours: Sequence[Behaviour],
-              desc: EnvDescription, env: gym.Env, obs_dim: int) -> Rollouts:
-    """Concatenate episodes (policy-major, then episode index) into flat columnar arrays."""
-    parts = [get(p, k) for p, k in order]
+              desc: EnvDescription, env: gym.Env, obs_dim: int,
+              table: dict[tuple[int, int], dict[str, np.ndarray]] | None = None) -> Rollouts:
+    """Concatenate episodes (policy-major, then episode index) into flat columnar arrays.
+
+    With ``table`` (the episodes' :data:`EPISODE_KEYS`, by (policy row, episode)), the
+    per-step arrays are not concatenated: they are :class:`~pplkit.storage.h5.RowBlocks`
+    columns that read the episodes (``get``) one after the other while the file is written,
+    so memory does not grow with the recording. The arrays are the same either way.
+    """
+    parts = [get(p, k) for p, k in order] if table is None else [table[(p, k)] for p, k in order]
     lengths = np.array([int(a["length"]) for a in parts], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if len(parts) else np.zeros(0, np.int64)
     policy_of_episode = np.array([p for p, _ in order], dtype=np.int32)
     E = len(parts)
+    T = int(lengths.sum())
+    act_dim = int(env.action_space.shape[0])
+    widths = {"observations": obs_dim, "actions": act_dim, "dist_mean": act_dim, "dist_log_std": act_dim}
+    dtypes = {"terminations": bool, "truncations": bool, "success": bool}
 
     def cat(key: str, dtype: Any, width: int | None = None) -> np.ndarray:
         if not parts:
             return np.zeros((0,) if width is None else (0, width), dtype)
         return np.concatenate([a[key] for a in parts]).astype(dtype, copy=False)
 
+    if table is None:
+        steps: dict[str, Any] = {key: cat(key, dtypes.get(key, np.float32), widths.get(key)) for key in STEP_KEYS}
+        steps["episode"] = np.repeat(np.arange(E, dtype=np.int32), lengths)
+        steps["timestep"] = (np.arange(T, dtype=np.int64) - np.repeat(offsets, lengths)).astype(np.int32)
+        steps["policy"] = np.repeat(policy_of_episode, lengths)
+    else:
+        columns = {key: ((T, widths[key]) if key in widths else (T,), dtypes.get(key, np.float32)) for key in STEP_KEYS}
+        columns.update({"episode": ((T,), np.int32), "timestep": ((T,), np.int32), "policy": ((T,), np.int32)})
+
+        def blocks() -> Any:
+            for e, (p, k) in enumerate(order):
+                a = get(p, k)
+                n = int(lengths[e])
+                block = {key: np.asarray(a[key]).astype(columns[key][1], copy=False) for key in STEP_KEYS}
+                block["episode"] = np.full(n, e, dtype=np.int32)
+                block["timestep"] = np.arange(n, dtype=np.int32)
+                block["policy"] = np.full(n, p, dtype=np.int32)
+                yield block
+
+        source = RowBlocks(columns, blocks)
+        steps = {key: source.column(key) for key in columns}
+
     goals = [a["goal"] for a in parts]
     goal = np.stack(goals).astype(np.float32) if goals and goals[0].size else None
-    act_dim = int(env.action_space.shape[0])
     return Rollouts(
-        observations=cat("observations", np.float32, obs_dim), actions=cat("actions", np.float32, act_dim),
-        rewards=cat("rewards", np.float32), terminations=cat("terminations", bool), truncations=cat("truncations", bool),
-        success=cat("success", bool),
-        episode=np.repeat(np.arange(E, dtype=np.int32), lengths),
-        timestep=(np.arange(int(lengths.sum()), dtype=np.int64) - np.repeat(offsets, lengths)).astype(np.int32),
-        policy=np.repeat(policy_of_episode, lengths),
-        log_prob=cat("log_prob", np.float32), dist_mean=cat("dist_mean", np.float32, act_dim),
-        dist_log_std=cat("dist_log_std", np.float32, act_dim),
+        **steps,
         episode_offset=offsets, episode_length=lengths.astype(np.int32), episode_policy=policy_of_episode,
         episode_seed=np.array([int(a["seed"]) for a in parts], dtype=np.int64),
         episode_return=np.array([float(a["return"]) for a in parts], dtype=np.float64),
@@ -854,15 +906,27 @@ def _assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, 
 
 
 def _stats(r: Rollouts, behaviours: Sequence[Behaviour]) -> list[PolicyStats]:
+    """What was recorded per policy; log-probs are summed in blocks of rows (an on-disk ``r`` is never read whole)."""
+    P = len(behaviours)
+    lp_sum = np.zeros(P, dtype=np.float64)
+    finite = np.ones(P, dtype=bool)
+    policy_steps = np.bincount(np.asarray(r.episode_policy, dtype=np.int64), weights=np.asarray(r.episode_length, np.float64),
+                               minlength=P).astype(np.int64)
+    block = 1 << 18
+    for lo in range(0, r.n_steps, block):
+        pol = np.asarray(r.policy[lo:lo + block], dtype=np.int64)
+        lp = np.asarray(r.log_prob[lo:lo + block], dtype=np.float64)
+        for p in np.unique(pol):
+            values = lp[pol == p]
+            finite[p] &= bool(np.all(np.isfinite(values)))
+            lp_sum[p] += float(values.sum())
     out = []
     for p, b in enumerate(behaviours):
         eps = r.episode_policy == p
-        steps = r.policy == p
-        lp = r.log_prob[steps].astype(np.float64)
         out.append(PolicyStats(
-            id=b.record.id, kind=b.record.kind, episodes=int(eps.sum()), steps=int(steps.sum()),
+            id=b.record.id, kind=b.record.kind, episodes=int(eps.sum()), steps=int(policy_steps[p]),
             successes=int(r.episode_success[eps].sum()), return_sum=float(r.episode_return[eps].sum()),
-            log_prob_sum=float(lp.sum()) if lp.size and np.all(np.isfinite(lp)) else float("nan"),
+            log_prob_sum=float(lp_sum[p]) if policy_steps[p] and finite[p] else float("nan"),
         ))
     return out
 

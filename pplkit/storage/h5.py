@@ -1,6 +1,8 @@
 """Writing and safely reading schema-v1 HDF5 files with h5py.
 
-Writers hand :func:`write_h5` a flat mapping ``"group/array" -> ndarray`` and root
+Writers hand :func:`write_h5` a flat mapping ``"group/array" -> ndarray`` (or an array
+*source*: :class:`ArraySource`, a column of :class:`RowBlocks`, an on-disk view, whose rows
+are written block by block, so a file larger than memory never is in memory) and root
 attributes; it checks them against :mod:`pplkit.storage.schema`, stores a SHA-256 of every
 array in the array's ``sha256`` attribute, and writes atomically. Readers go through
 :func:`open_h5`, which refuses anything that is not a pplkit file of the expected kind, and
@@ -16,7 +18,7 @@ import datetime as _dt
 import json
 import os
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +28,7 @@ import numpy as np
 from pplkit._version import __version__
 from pplkit.errors import DatasetFileError, PplkitError
 from pplkit.storage.atomic import atomic_output
-from pplkit.storage.checksums import array_sha256, content_sha256
+from pplkit.storage.checksums import ArrayHasher, array_sha256, content_sha256
 from pplkit.storage.schema import (
     ARRAYS,
     FILE_KINDS,
@@ -51,6 +53,13 @@ def default_command() -> str:
     return " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else ""
 
 
+def _check_cast(name: str, dtype: np.dtype, target: np.dtype) -> None:
+    if dtype != target and not np.can_cast(dtype, target, casting="same_kind") and not (
+        dtype.kind in "iub" and target.kind in "iubf"
+    ):
+        raise ValueError(f"array {name!r} has dtype {dtype}, schema says {target}")
+
+
 def _as_spec_array(name: str, value: Any) -> np.ndarray:
     spec = spec_for(name)
     if spec is None:
@@ -61,12 +70,131 @@ def _as_spec_array(name: str, value: Any) -> np.ndarray:
     array = np.asarray(value)
     target = np.dtype(spec.dtype)
     if array.dtype != target:
-        if not np.can_cast(array.dtype, target, casting="same_kind") and not (
-            array.dtype.kind in "iub" and target.kind in "iubf"
-        ):
-            raise ValueError(f"array {name!r} has dtype {array.dtype}, schema says {target}")
+        _check_cast(name, array.dtype, target)
         array = array.astype(target)
     return array
+
+
+# ------------------------------------------------------------------ array sources (streamed writes)
+
+# Rows gathered from a source before one write: at most this many bytes per array.
+WRITE_BLOCK_BYTES = 8 << 20
+
+
+class ArraySource:
+    """An array known by its ``shape`` and ``dtype`` whose rows come in blocks, in order.
+
+    ``blocks()`` returns an iterable of ``(n_i, *shape[1:])`` arrays with ``sum(n_i) ==
+    shape[0]``; it is called once per write. :func:`write_h5` writes such an array block by
+    block into a chunked dataset, hashing it on the way, so only a block is ever in memory.
+    Anything with ``shape``, ``dtype`` and ``blocks()`` (e.g.
+    :class:`pplkit.storage.views.DiskArray`) is a source too.
+    """
+
+    def __init__(self, shape: tuple[int, ...], dtype: Any, blocks: Callable[[], Iterable[np.ndarray]]) -> None:
+        self.shape = tuple(int(n) for n in shape)
+        self.dtype = np.dtype(dtype)
+        self._blocks = blocks
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def blocks(self) -> Iterable[np.ndarray]:
+        """The rows, block after block."""
+        return self._blocks()
+
+
+class RowBlocks:
+    """Several arrays with the same rows whose blocks are produced together, in one pass.
+
+    ``columns`` maps a key to the (shape, dtype) of its whole array (all with the same
+    ``shape[0]``); ``blocks()`` yields mappings key → block, each with the same number of
+    rows for every key. :meth:`column` gives the array of one key, to put in the mapping
+    handed to :func:`write_h5`; the columns of one ``RowBlocks`` are filled in a single pass
+    (e.g. one read of every journal chunk of a recording, not one per array).
+    """
+
+    def __init__(self, columns: Mapping[str, tuple[tuple[int, ...], Any]],
+                 blocks: Callable[[], Iterable[Mapping[str, np.ndarray]]]) -> None:
+        self.columns = {k: (tuple(int(n) for n in shape), np.dtype(dtype)) for k, (shape, dtype) in columns.items()}
+        rows = {shape[0] for shape, _ in self.columns.values()}
+        if len(rows) > 1:
+            raise ValueError(f"columns of one RowBlocks need the same number of rows, got {sorted(rows)}")
+        self._blocks = blocks
+
+    def blocks(self) -> Iterable[Mapping[str, np.ndarray]]:
+        """Mappings key → rows, block after block."""
+        return self._blocks()
+
+    def column(self, key: str) -> RowColumn:
+        """The array of ``key``."""
+        return RowColumn(self, key)
+
+
+class RowColumn:
+    """One array of a :class:`RowBlocks` (``shape``, ``dtype``)."""
+
+    def __init__(self, parent: RowBlocks, key: str) -> None:
+        self.parent, self.key = parent, key
+        self.shape, self.dtype = parent.columns[key]
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+
+def is_source(value: Any) -> bool:
+    """Whether ``value`` is an array source (written block by block) rather than array data."""
+    return isinstance(value, RowColumn) or (not isinstance(value, np.ndarray) and hasattr(value, "blocks")
+                                            and hasattr(value, "shape") and hasattr(value, "dtype"))
+
+
+def _coalesce(blocks: Iterable[Mapping[str, np.ndarray]], row_bytes: int) -> Iterator[dict[str, np.ndarray]]:
+    """Blocks joined into runs of about :data:`WRITE_BLOCK_BYTES` (fewer, larger HDF5 writes)."""
+    limit = max(1, WRITE_BLOCK_BYTES // max(1, row_bytes))
+    pending: list[Mapping[str, np.ndarray]] = []
+    rows = 0
+    for block in blocks:
+        n = len(next(iter(block.values()))) if block else 0
+        if n == 0:
+            continue
+        pending.append(block)
+        rows += n
+        if rows >= limit:
+            yield {k: np.concatenate([b[k] for b in pending]) if len(pending) > 1 else np.asarray(pending[0][k]) for k in block}
+            pending, rows = [], 0
+    if pending:
+        yield {k: np.concatenate([b[k] for b in pending]) if len(pending) > 1 else np.asarray(pending[0][k]) for k in pending[0]}
+
+
+def _fill_streamed(f: h5py.File, group: list[tuple[str, Any]], key_of: Callable[[Any], str],
+                   blocks: Iterable[Mapping[str, np.ndarray]]) -> dict[str, str]:
+    """Write the rows of one pass of a source into its (already created) datasets; return their checksums."""
+    hashers = {name: ArrayHasher(src.shape, f[name].dtype) for name, src in group}
+    row_bytes = sum(int(np.prod(src.shape[1:], dtype=np.int64)) * f[name].dtype.itemsize for name, src in group)
+    lo = 0
+    for block in _coalesce(({name: b[key_of(src)] for name, src in group} for b in blocks), row_bytes):
+        n = None
+        for name, src in group:
+            rows = np.asarray(block[name])
+            ds = f[name]
+            if rows.ndim != len(src.shape) or tuple(rows.shape[1:]) != src.shape[1:]:
+                raise ValueError(f"array {name!r}: a block of shape {rows.shape} does not fit shape {src.shape}")
+            if n is None:
+                n = rows.shape[0]
+            elif rows.shape[0] != n:
+                raise ValueError(f"array {name!r}: blocks of one pass differ in rows ({rows.shape[0]} vs {n})")
+            if lo + n > src.shape[0]:
+                raise ValueError(f"array {name!r}: its source gives more than the {src.shape[0]} rows it declares")
+            if rows.dtype != ds.dtype:
+                _check_cast(name, rows.dtype, ds.dtype)
+                rows = rows.astype(ds.dtype)
+            ds[lo:lo + n] = rows
+            hashers[name].update(rows)
+        lo += n or 0
+    for name, src in group:
+        if lo != src.shape[0]:
+            raise ValueError(f"array {name!r}: its source gave {lo} rows, it declares {src.shape[0]}")
+    return {name: h.hexdigest() for name, h in hashers.items()}
 
 
 def resolve_dims(shapes: Mapping[str, tuple[int, ...]]) -> tuple[dict[str, int], list[str]]:
@@ -93,9 +221,13 @@ def chunk_rows(name: str, array: np.ndarray) -> int:
     Per-segment arrays such as ``policy_labels/dist_mean (K, L, act_dim)`` have large rows,
     and random reads of a few hundred segments should not pull megabytes of chunks each.
     """
+    return _chunk_rows(name, tuple(array.shape), array.dtype)
+
+
+def _chunk_rows(name: str, shape: tuple[int, ...], dtype: np.dtype) -> int:
     if name.startswith("steps/"):
         return STEP_CHUNK_ROWS
-    row_bytes = max(1, int(np.prod(array.shape[1:], dtype=np.int64)) * array.dtype.itemsize)
+    row_bytes = max(1, int(np.prod(shape[1:], dtype=np.int64)) * np.dtype(dtype).itemsize)
     return int(min(4096, max(1, CHUNK_BYTES // row_bytes)))
 
 
@@ -109,6 +241,9 @@ def _attr_value(value: Any) -> Any:
 
 # Files up to this size are built in memory and written with one plain write (see h5_writer).
 IN_MEMORY_MAX_BYTES = 1 << 30
+# ... but a file written from array sources (streamed) only up to this size: the image would
+# otherwise hold the whole file in memory, which streaming is there to avoid.
+STREAMED_IN_MEMORY_MAX_BYTES = 16 << 20
 
 
 def _free_bytes(folder: Path) -> int | None:
@@ -131,7 +266,7 @@ def _is_no_space(exc: BaseException) -> bool:
 
 
 @contextlib.contextmanager
-def h5_writer(tmp: Path, final: Path, size_hint: int, **kwargs: Any) -> Iterator[h5py.File]:
+def h5_writer(tmp: Path, final: Path, size_hint: int, *, streamed: bool = False, **kwargs: Any) -> Iterator[h5py.File]:
     """An h5py file to write whose bytes end up at ``tmp``; errors of a full disk become :class:`PplkitError`.
 
     HDF5 fails badly on a full disk: the write error surfaces while the file is closed, as a
@@ -141,9 +276,11 @@ def h5_writer(tmp: Path, final: Path, size_hint: int, **kwargs: Any) -> Iterator
     plain ``write``, whose ``ENOSPC`` is an ordinary ``OSError`` that nothing else depends
     on. A larger file is written directly, after checking the free space of its folder; a
     disk that still fills up is handled by closing what h5py has open and mapping the error.
+    A ``streamed`` file (written from array sources, whose data is never all in memory) is
+    built in memory only up to :data:`STREAMED_IN_MEMORY_MAX_BYTES`.
     """
     tmp, final = Path(tmp), Path(final)
-    if size_hint <= IN_MEMORY_MAX_BYTES:
+    if size_hint <= (min(IN_MEMORY_MAX_BYTES, STREAMED_IN_MEMORY_MAX_BYTES) if streamed else IN_MEMORY_MAX_BYTES):
         f = h5py.File(f"{tmp.name}-image", "w", driver="core", backing_store=False, **kwargs)
         try:
             yield f
@@ -266,14 +403,29 @@ def write_h5(
 ) -> str:
     """Write a schema-v1 file of ``kind`` atomically; return its ``content_sha256``.
 
-    ``arrays`` maps ``group/array`` to data; dict/list attribute values are stored as JSON.
-    Per-step arrays are chunked by :data:`STEP_CHUNK_ROWS` rows for random segment reads.
+    ``arrays`` maps ``group/array`` to data or to an array source (:func:`is_source`:
+    :class:`ArraySource`, a :class:`RowBlocks` column, an on-disk view), whose rows are
+    written block by block and hashed as they go: the file and every checksum are the same
+    as from the whole array, and memory stays at a few blocks whatever the file's size.
+    Dict/list attribute values are stored as JSON. Per-step arrays are chunked by
+    :data:`STEP_CHUNK_ROWS` rows for random segment reads.
     """
     if kind not in FILE_KINDS:
         raise ValueError(f"unknown file kind {kind!r}")
     if compression not in COMPRESSIONS:
         raise PplkitError(f"unknown compression {compression!r}", "use gzip, lzf or none")
-    data = {name: _as_spec_array(name, value) for name, value in arrays.items()}
+    data: dict[str, Any] = {}
+    for name, value in arrays.items():
+        if is_source(value):
+            spec = spec_for(name)
+            if spec is None:
+                raise ValueError(f"array {name!r} is not in schema v{SCHEMA_VERSION}")
+            if spec.dtype == "str" or len(value.shape) == 0:
+                raise ValueError(f"array {name!r}: only numeric arrays with rows can be written from a source")
+            _check_cast(name, np.dtype(value.dtype), np.dtype(spec.dtype))
+            data[name] = value
+        else:
+            data[name] = _as_spec_array(name, value)
     for name in data:
         spec = spec_for(name)
         assert spec is not None
@@ -282,46 +434,78 @@ def write_h5(
     missing = [s.name for s in specs_for_kind(kind) if s.required and "*" not in s.name and s.name not in data]
     if missing:
         raise ValueError(f"{kind} file lacks required arrays {missing}")
-    _, problems = resolve_dims({n: a.shape for n, a in data.items()})
+    _, problems = resolve_dims({n: tuple(a.shape) for n, a in data.items()})
     if problems:
         raise ValueError("inconsistent arrays: " + "; ".join(problems))
 
-    checksums = {name: array_sha256(a) for name, a in data.items()}
+    streamed = {name: value for name, value in data.items() if is_source(value)}
+    checksums = {name: array_sha256(a) for name, a in data.items() if name not in streamed}
     root = {
         "schema_version": SCHEMA_VERSION,
         "kind": kind,
         "pplkit_version": __version__,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "command": default_command() if command is None else command,
-        "content_sha256": content_sha256(checksums),
+        # streamed arrays are hashed while written: the real value replaces this one in place
+        "content_sha256": content_sha256(checksums) if not streamed else "0" * 64,
     }
     root.update({k: _attr_value(v) for k, v in (attrs or {}).items()})
 
-    size_hint = sum(a.nbytes if a.dtype != object else sum(len(str(x)) + 16 for x in a.ravel()) for a in data.values())
+    def nbytes(name: str, a: Any) -> int:
+        if name in streamed:
+            return int(np.prod(a.shape, dtype=np.int64)) * np.dtype(spec_for(name).dtype).itemsize  # type: ignore[union-attr]
+        return a.nbytes if a.dtype != object else sum(len(str(x)) + 16 for x in a.ravel())
+
+    size_hint = sum(nbytes(n, a) for n, a in data.items()) + (1 << 20)
     with atomic_output(path, overwrite=overwrite) as tmp:
-        with h5_writer(tmp, Path(path), size_hint + (1 << 20), track_order=True) as f:
+        with h5_writer(tmp, Path(path), size_hint, track_order=True, streamed=bool(streamed)) as f:
             for key, value in root.items():
                 f.attrs[key] = value
             for name, array in data.items():
+                dtype = np.dtype(spec_for(name).dtype) if name in streamed else array.dtype  # type: ignore[union-attr]
+                shape = tuple(array.shape)
                 kwargs: dict[str, Any] = {}
-                if array.dtype == object:
+                if dtype.kind == "O":
                     kwargs["dtype"] = STR_DTYPE
-                if array.ndim >= 1 and array.shape[0] > 0 and array.dtype != object:
-                    rows = min(array.shape[0], chunk_rows(name, array))
-                    kwargs["chunks"] = (rows, *array.shape[1:]) if all(array.shape[1:]) else None
+                if len(shape) >= 1 and shape[0] > 0 and dtype.kind != "O":
+                    rows = min(shape[0], _chunk_rows(name, shape, dtype))
+                    kwargs["chunks"] = (rows, *shape[1:]) if all(shape[1:]) else None
                     if compression and kwargs["chunks"]:
                         kwargs["compression"] = compression
                         kwargs["shuffle"] = True
                     if kwargs.get("chunks") is None:
                         kwargs.pop("chunks")
-                ds = f.create_dataset(name, data=array, **kwargs)
-                ds.attrs["sha256"] = checksums[name]
-            for group, gattrs in (group_attrs or {}).items():
-                g = f.require_group(group)
+                if name in streamed:
+                    ds = f.create_dataset(name, shape=shape, dtype=dtype, **kwargs)
+                else:
+                    ds = f.create_dataset(name, data=array, **kwargs)
+                    ds.attrs["sha256"] = checksums[name]
+            for parent, group in _stream_groups(streamed):
+                if isinstance(parent, RowBlocks):
+                    found = _fill_streamed(f, group, lambda src: src.key, parent.blocks())
+                else:  # a lone source: its blocks are the one column of the pass
+                    found = _fill_streamed(f, group, lambda _src: "", ({"": b} for b in parent.blocks()))
+                for name, digest in found.items():
+                    f[name].attrs["sha256"] = digest
+                checksums.update(found)
+            if streamed:
+                root["content_sha256"] = content_sha256(checksums)
+                f.attrs.modify("content_sha256", root["content_sha256"])
+            for group_name, gattrs in (group_attrs or {}).items():
+                g = f.require_group(group_name)
                 for key, value in gattrs.items():
                     g.attrs[key] = _attr_value(value)
             f.flush()
     return root["content_sha256"]
+
+
+def _stream_groups(streamed: Mapping[str, Any]) -> list[tuple[Any, list[tuple[str, Any]]]]:
+    """Sources by the pass that fills them: the columns of one :class:`RowBlocks` together, others alone."""
+    groups: dict[int, tuple[Any, list[tuple[str, Any]]]] = {}
+    for name, src in streamed.items():
+        parent = src.parent if isinstance(src, RowColumn) else src
+        groups.setdefault(id(parent), (parent, []))[1].append((name, src))
+    return list(groups.values())
 
 
 def _check_safe(f: h5py.File, path: Path) -> None:
@@ -482,14 +666,20 @@ def read_json_attr(f: h5py.File | h5py.Group, key: str, path: Path | str) -> Any
 
 
 def read_arrays(
-    path: Path | str, kinds: tuple[str, ...] | None = None, names: list[str] | None = None
-) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    path: Path | str, kinds: tuple[str, ...] | None = None, names: list[str] | None = None,
+    lazy: tuple[str, ...] = (),
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """Load arrays (all, or ``names``) and root attributes into memory, checking shapes.
 
-    Strings come back as ``object`` arrays of ``str``. Checksums are not verified here
-    (``pplkit validate`` does that).
+    Strings come back as ``object`` arrays of ``str``. Numeric arrays whose name starts with
+    one of the ``lazy`` prefixes (e.g. ``"steps/"``) come back as read-only on-disk views
+    (:class:`pplkit.storage.views.DiskArray`, sharing one handle of the file), checked the
+    same way but not read. Checksums are not verified here (``pplkit validate`` does that).
     """
+    from pplkit.storage.views import DiskArray, FileHandle
+
     path = Path(path)
+    handle = FileHandle(path, kinds) if lazy else None
     with open_h5(path, kinds) as f:
         try:
             datasets = list_arrays(f)
@@ -509,13 +699,15 @@ def read_arrays(
                 if spec.dtype == "str":
                     text = [x.decode("utf-8") if isinstance(x, bytes) else str(x) for x in ds[()]]
                     arrays[name] = np.array(text, dtype=object).reshape(ds.shape)
+                elif handle is not None and name.startswith(lazy) and ds.ndim >= 1:
+                    arrays[name] = DiskArray(handle, name, ds.shape, ds.dtype)
                 else:
                     arrays[name] = ds[()]
         except DatasetFileError:
             raise
         except Exception as exc:  # noqa: BLE001 - damaged files raise OSError, KeyError, ...
             raise DatasetFileError(f"{path} is damaged ({type(exc).__name__}: {exc})", "re-create it, or restore a copy") from exc
-    _, problems = resolve_dims({n: a.shape for n, a in arrays.items()})
+    _, problems = resolve_dims({n: tuple(a.shape) for n, a in arrays.items()})
     if problems:
         raise DatasetFileError(f"{path}: {problems[0]}", "the file is damaged; run pplkit validate")
     return arrays, attrs

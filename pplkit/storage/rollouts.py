@@ -1,8 +1,11 @@
 """The rollouts file: recorded episodes, every step tagged with its behaviour policy.
 
-:class:`Rollouts` holds the arrays in memory (flat, columnar, D4RL style: episode ``i`` is
-rows ``episode_offset[i] : episode_offset[i] + episode_length[i]`` of every ``steps/*``
-array); :func:`write_rollouts` / :func:`read_rollouts` move it to and from HDF5.
+:class:`Rollouts` holds the arrays (flat, columnar, D4RL style: episode ``i`` is rows
+``episode_offset[i] : episode_offset[i] + episode_length[i]`` of every ``steps/*`` array);
+:func:`write_rollouts` / :func:`read_rollouts` move it to and from HDF5. ``read_rollouts(path,
+lazy=True)`` keeps the per-step arrays on disk (:class:`pplkit.storage.views.DiskArray`,
+read by the rows asked for) and only the per-episode and policy tables in memory, so a
+file of any number of steps can be labelled, checked and copied in bounded memory.
 """
 
 from __future__ import annotations
@@ -17,8 +20,12 @@ import pandas as pd
 
 from pplkit.envs import EnvDescription
 from pplkit.errors import DatasetFileError, PplkitError
-from pplkit.storage.h5 import read_arrays, write_h5
+from pplkit.storage.h5 import is_source, read_arrays, write_h5
 from pplkit.storage.spaces import space_from_json, space_to_json
+from pplkit.storage.views import DiskArray
+
+# Rows per block of the consistency checks (check_rollouts) over per-step columns.
+CHECK_BLOCK_ROWS = 1 << 18
 
 POLICY_KINDS = ("sac", "gaussian-noise", "random", "deterministic", "scripted")
 
@@ -163,6 +170,18 @@ class Rollouts:
             raise PplkitError(f"no behaviour policy {policy_id!r} in these rollouts", f"known: {', '.join(ids)}")
         return ids.index(policy_id)
 
+    @property
+    def lazy(self) -> bool:
+        """Whether per-step arrays are on-disk views (:func:`read_rollouts` with ``lazy=True``)."""
+        return any(isinstance(getattr(self, name), DiskArray) for name in self.STEP_FIELDS)
+
+    def close(self) -> None:
+        """Close the file behind on-disk views (a later read reopens it); nothing for in-memory arrays."""
+        for name in self.STEP_FIELDS:
+            value = getattr(self, name)
+            if isinstance(value, DiskArray):
+                value.handle.close()
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The schema's ``steps/*``, ``episodes/*`` and ``policies/*`` arrays."""
         arrays = {f"steps/{name}": getattr(self, name) for name in self.STEP_FIELDS}
@@ -222,18 +241,28 @@ def check_rollouts(r: Rollouts) -> list[str]:
         problems.append("episodes/offset: no episodes but steps exist")
     if np.any(lengths <= 0):
         problems.append("episodes/length: every episode needs at least one step")
-    if not problems and T:
-        expected_episode = np.repeat(np.arange(E, dtype=np.int64), lengths)
-        if not np.array_equal(np.asarray(r.episode, dtype=np.int64), expected_episode):
+    columns = (r.episode, r.timestep, r.policy)
+    if not problems and T and all(_readable(c) for c in columns):  # write-only sources: their writer's columns
+        bad = {"episode": False, "timestep": False, "policy": False}
+        episode_policy = np.asarray(r.episode_policy, dtype=np.int64)
+        for lo in range(0, T, CHECK_BLOCK_ROWS):  # in blocks: on-disk columns are never read whole
+            hi = min(T, lo + CHECK_BLOCK_ROWS)
+            rows = np.arange(lo, hi, dtype=np.int64)
+            ep = np.searchsorted(offsets, rows, side="right") - 1  # offsets tile the rows (checked above)
+            bad["episode"] |= not np.array_equal(np.asarray(r.episode[lo:hi], dtype=np.int64), ep)
+            bad["timestep"] |= not np.array_equal(np.asarray(r.timestep[lo:hi], dtype=np.int64), rows - offsets[ep])
+            bad["policy"] |= not np.array_equal(np.asarray(r.policy[lo:hi], dtype=np.int64), episode_policy[ep])
+        if bad["episode"]:
             problems.append("steps/episode: does not match episodes/offset and episodes/length")
-        expected_t = np.arange(T, dtype=np.int64) - np.repeat(offsets, lengths)
-        if not np.array_equal(np.asarray(r.timestep, dtype=np.int64), expected_t):
+        if bad["timestep"]:
             problems.append("steps/timestep: does not count 0, 1, … within each episode")
-        if not np.array_equal(np.asarray(r.policy, dtype=np.int64), np.repeat(np.asarray(r.episode_policy, dtype=np.int64), lengths)):
+        if bad["policy"]:
             problems.append("steps/policy: differs from episodes/policy within an episode")
     for name, refs in (("steps/policy", r.policy), ("episodes/policy", r.episode_policy)):
-        refs = np.asarray(refs)
-        if refs.size and (refs.min() < 0 or refs.max() >= P):
+        if not _readable(refs):
+            continue
+        low, high = _min_max(refs)
+        if low is not None and (low < 0 or high >= P):
             problems.append(f"{name}: refers to policy rows outside 0..{P - 1}")
     ids = r.policy_ids()
     if len(set(ids)) != len(ids):
@@ -241,11 +270,34 @@ def check_rollouts(r: Rollouts) -> list[str]:
     return problems
 
 
+def _readable(values: Any) -> bool:
+    """Whether a column can be read back (an array or an on-disk view; not a write-only array source)."""
+    return not is_source(values) or isinstance(values, DiskArray)
+
+
+def _min_max(values: Any) -> tuple[int | None, int | None]:
+    """(min, max) of an integer column, in blocks for an on-disk one; (None, None) if empty."""
+    if not isinstance(values, DiskArray):
+        values = np.asarray(values)
+        return (None, None) if values.size == 0 else (int(values.min()), int(values.max()))
+    low = high = None
+    for block in values.blocks(CHECK_BLOCK_ROWS):
+        if block.size:
+            low = int(block.min()) if low is None else min(low, int(block.min()))
+            high = int(block.max()) if high is None else max(high, int(block.max()))
+    return low, high
+
+
 def write_rollouts(
     path: Path | str, rollouts: Rollouts, *, compression: str | None = None, command: str | None = None,
     extra_attrs: dict[str, Any] | None = None,
 ) -> str:
-    """Check and write a rollouts file atomically; return its content checksum."""
+    """Check and write a rollouts file atomically; return its content checksum.
+
+    Per-step arrays may be on-disk views or array sources (:func:`pplkit.storage.h5.is_source`):
+    they are written block by block (per-step columns given as sources are not re-read by
+    the checks: their writer builds them from the episode table).
+    """
     problems = check_rollouts(rollouts)
     if problems:
         raise ValueError("inconsistent rollouts: " + "; ".join(problems))
@@ -254,9 +306,13 @@ def write_rollouts(
     return write_h5(path, "rollouts", rollouts.to_arrays(), attrs, compression=compression, command=command)
 
 
-def read_rollouts(path: Path | str) -> Rollouts:
-    """Read a rollouts (or dataset) file into memory; raises :class:`DatasetFileError` if bad."""
-    arrays, attrs = read_arrays(path, kinds=("rollouts", "dataset"))
+def read_rollouts(path: Path | str, *, lazy: bool = False) -> Rollouts:
+    """Read a rollouts (or dataset) file; raises :class:`DatasetFileError` if bad.
+
+    ``lazy``: the per-step ``steps/*`` arrays stay on disk as :class:`~pplkit.storage.views.DiskArray`
+    views (checked in blocks); call :meth:`Rollouts.close` when done (or let them go).
+    """
+    arrays, attrs = read_arrays(path, kinds=("rollouts", "dataset"), lazy=("steps/",) if lazy else ())
     try:
         rollouts = Rollouts.from_arrays(arrays, attrs, path)
         problems = check_rollouts(rollouts)

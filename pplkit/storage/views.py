@@ -1,0 +1,189 @@
+"""Read-only on-disk views of a file's arrays: rows read when asked for, never the whole array.
+
+A :class:`DiskArray` stands for one numeric dataset of a pplkit file (``shape``, ``dtype``,
+``len``) and reads only what it is indexed with: ``a[i]``, ``a[lo:hi]``, ``a[rows]`` for an
+integer array of any shape (read as a few contiguous slabs of at most
+:data:`SLAB_ROWS` rows around the sorted rows, so a batch of nearby steps is one read) or a
+boolean mask. ``blocks()`` yields the rows in order, a block at a time, which makes a view an
+array source of :func:`pplkit.storage.h5.write_h5` (a file copied into another block by
+block). ``np.asarray(view)`` reads it all, for code that needs the whole array.
+
+The views of one file share one :class:`FileHandle`, opened (with :func:`~pplkit.storage.h5.open_h5`'s
+checks) on the first read and closed by :meth:`FileHandle.close` or when the last view goes;
+a pickled view (an executor sharing it) carries only the path and reopens it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+# Rows per read of blocks() and at most per slab of an indexed read.
+SLAB_ROWS = 1 << 16
+# Sorted rows further apart than this are read as separate slabs.
+GAP_ROWS = 1024
+
+
+class FileHandle:
+    """A pplkit file opened read-only on first use and shared by its views."""
+
+    def __init__(self, path: Path | str, kinds: tuple[str, ...] | None = None) -> None:
+        self.path = Path(path)
+        self.kinds = kinds
+        self._stack: contextlib.ExitStack | None = None
+        self._file: h5py.File | None = None
+
+    @property
+    def file(self) -> h5py.File:
+        """The open file."""
+        if self._file is None:
+            from pplkit.storage.h5 import open_h5
+
+            stack = contextlib.ExitStack()
+            self._file = stack.enter_context(open_h5(self.path, self.kinds))
+            self._stack = stack
+        return self._file
+
+    def close(self) -> None:
+        """Close the file (a later read opens it again)."""
+        if self._stack is not None:
+            with contextlib.suppress(Exception):
+                self._stack.close()
+        self._stack, self._file = None, None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"path": self.path, "kinds": self.kinds}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["path"], state["kinds"])  # type: ignore[misc]
+
+    def __del__(self) -> None:  # pragma: no cover - depends on the garbage collector
+        self.close()
+
+
+class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
+    """Dataset ``name`` of the file behind ``handle``, read on demand (see the module docstring).
+
+    ``shape`` and ``dtype`` are the dataset's (checked against the schema by whoever made
+    the view, :func:`pplkit.storage.rollouts.read_rollouts`). Arithmetic, comparisons and
+    ufuncs (``view == 1``, ``np.isnan(view)``) read the whole array first: they are there so
+    a view can stand in for an array anywhere, not for large arrays.
+    """
+
+    def __array_ufunc__(self, ufunc: Any, method: str, *inputs: Any, **kwargs: Any) -> Any:
+        inputs = tuple(np.asarray(x) if isinstance(x, DiskArray) else x for x in inputs)
+        if "out" in kwargs:
+            kwargs["out"] = tuple(np.asarray(x) if isinstance(x, DiskArray) else x for x in kwargs["out"])
+        return getattr(ufunc, method)(*inputs, **kwargs)
+
+    def __init__(self, handle: FileHandle, name: str, shape: tuple[int, ...], dtype: Any) -> None:
+        self.handle = handle
+        self.name = name
+        self.shape = tuple(int(n) for n in shape)
+        self.dtype = np.dtype(dtype)
+
+    # ---- array-like attributes
+    @property
+    def ndim(self) -> int:
+        """Number of dimensions."""
+        return len(self.shape)
+
+    @property
+    def size(self) -> int:
+        """Number of elements."""
+        return int(np.prod(self.shape, dtype=np.int64))
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the whole array in memory."""
+        return self.size * self.dtype.itemsize
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __repr__(self) -> str:
+        return f"DiskArray({str(self.handle.path)!r}, {self.name!r}, shape={self.shape}, dtype={self.dtype})"
+
+    @property
+    def _ds(self) -> h5py.Dataset:
+        return self.handle.file[self.name]
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        out = self._ds[()] if self.shape[0] else np.zeros(self.shape, self.dtype)
+        return out if dtype is None else out.astype(dtype, copy=False)
+
+    # ---- reads
+    def blocks(self, rows: int = SLAB_ROWS) -> Iterator[np.ndarray]:
+        """The rows in order, ``rows`` at a time."""
+        for lo in range(0, self.shape[0], rows):
+            yield self._ds[lo:min(self.shape[0], lo + rows)]
+
+    def __getitem__(self, key: Any) -> Any:
+        rest: tuple[Any, ...] = ()
+        if isinstance(key, tuple):
+            key, rest = (key[0], key[1:]) if key else (slice(None), ())
+        if isinstance(key, (int, np.integer)):
+            i = int(key) + (self.shape[0] if int(key) < 0 else 0)
+            if not 0 <= i < self.shape[0]:
+                raise IndexError(f"index {int(key)} is out of bounds for {self.name} with {self.shape[0]} rows")
+            out = self._ds[i]
+        elif isinstance(key, slice):
+            lo, hi, step = key.indices(self.shape[0])
+            out = self._ds[lo:hi] if step == 1 else (self._ds[lo:hi:step] if step > 0 else self[np.arange(lo, hi, step)])
+        elif key is Ellipsis:
+            out = np.asarray(self)
+        else:
+            index = np.asarray(key)
+            if index.dtype == bool:
+                if index.shape != self.shape[:1]:
+                    raise IndexError(f"boolean index of shape {index.shape} does not match {self.name} with {self.shape[0]} rows")
+                index = np.flatnonzero(index)
+            if index.dtype.kind not in "iu":
+                raise IndexError(f"{self.name}: only integers, slices and integer or boolean arrays index a DiskArray")
+            out = self.take(index)
+        return out[(slice(None), *rest)] if rest and np.ndim(out) else (out[rest] if rest else out)
+
+    def astype(self, dtype: Any, copy: bool = True) -> np.ndarray:
+        """The whole array, read and cast."""
+        return np.asarray(self).astype(dtype, copy=copy)
+
+    def take(self, rows: np.ndarray) -> np.ndarray:
+        """``array[rows]`` for integer ``rows`` of any shape: ``rows.shape + shape[1:]``.
+
+        The distinct rows are read in sorted order as contiguous slabs (nearby rows share one
+        read; no slab exceeds :data:`SLAB_ROWS` rows), then put in the order asked for.
+        """
+        rows = np.asarray(rows, dtype=np.int64)
+        n = self.shape[0]
+        flat = rows.ravel()
+        if flat.size and (flat.min() < -n or flat.max() >= n):
+            raise IndexError(f"row index out of bounds for {self.name} with {n} rows")
+        flat = np.where(flat < 0, flat + n, flat)
+        out = np.empty((flat.size, *self.shape[1:]), dtype=self.dtype)
+        if flat.size:
+            unique, inverse = np.unique(flat, return_inverse=True)
+            values = np.empty((unique.size, *self.shape[1:]), dtype=self.dtype)
+            ds = self._ds
+            # cut where rows jump by more than GAP_ROWS, and wherever a slab would exceed SLAB_ROWS
+            cuts = np.flatnonzero(np.diff(unique) > GAP_ROWS) + 1
+            bounds = np.concatenate([[0], cuts, [unique.size]]).astype(np.int64)
+            for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+                while a < b:
+                    lo = int(unique[a])
+                    c = a + int(np.searchsorted(unique[a:b], lo + SLAB_ROWS))
+                    hi = int(unique[c - 1]) + 1
+                    values[a:c] = ds[lo:hi][unique[a:c] - lo]
+                    a = c
+            out[:] = values[inverse.ravel()]
+        return out.reshape(rows.shape + self.shape[1:])
+
+
+def gather(array: Any, rows: np.ndarray, dtype: Any = None) -> np.ndarray:
+    """``array[rows]`` as an ndarray for an in-memory array or a :class:`DiskArray` (reads only those rows)."""
+    out = array.take(rows) if isinstance(array, DiskArray) else np.asarray(array)[rows]
+    return out if dtype is None else np.asarray(out, dtype=dtype)
