@@ -9,7 +9,7 @@ PPLKIT := $(VENV)/bin/pplkit
 CONSTRAINTS := constraints.txt
 PYTEST_ARGS ?=
 
-.PHONY: demo test test-fast install install-test bench bench-learning bench-oracle lint clean
+.PHONY: demo test test-fast install install-test bench bench-learning bench-oracle bench-scale lint clean
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -61,6 +61,13 @@ bench: install-test
 BENCH_LEARNING_ARGS ?=
 bench-learning: install-test
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.bench_learning $(BENCH_LEARNING_ARGS)
+
+# A build at CPL's scale: record → label → export → load of 250 and 2,500 episodes × 500 steps of
+# button-press-v3 (20,000 segments, 10,000 sparse pairs); time and peak memory per stage (10–20 min
+# on 2 cores; too long for make bench). BENCH_SCALE_ARGS=--quick for a short version.
+BENCH_SCALE_ARGS ?=
+bench-scale: install-test
+	OMP_NUM_THREADS=1 $(PY) -m benchmarks.bench_scale $(BENCH_SCALE_ARGS)
 
 # Time to a confirmed 95% oracle on the six Meta-World tasks, with and without demos (about an
 # hour on 2 cores; make bench runs its --quick version). BENCH_ORACLE_ARGS=--tasks drawer-open-v3

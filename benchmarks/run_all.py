@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SEPARATE = {"bench_learning"}  # run with --only learning, or make bench-learning
+SEPARATE = {"bench_learning", "bench_scale"}  # run with --only NAME, or make bench-learning / bench-scale
 
 
 def machine() -> str:
@@ -35,6 +35,21 @@ def machine() -> str:
         pass
     return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
             f"torch {torch.__version__} ({torch.get_num_threads()} threads)")
+
+
+def previous_sections(path: Path) -> dict[str, str]:
+    """The ``## bench_*`` sections of an existing results file, by benchmark name (kept for those not run)."""
+    try:
+        text = path.read_text()
+    except OSError:
+        return {}
+    found: dict[str, str] = {}
+    parts = text.split("\n## ")
+    for part in parts[1:]:
+        name = part.split("\n", 1)[0].strip()
+        if name.startswith("bench_"):
+            found[name] = "## " + part.rstrip("\n") + "\n"
+    return found
 
 
 def main() -> int:
@@ -72,7 +87,9 @@ def main() -> int:
         f"- command: `python -m benchmarks.run_all{' --quick' if args.quick else ''}` (`make bench`)\n\n"
         "Ratios are measured against a reference in the same run; absolute numbers drift run to run.\n\n"
     )
-    Path(args.out).write_text(header + "\n".join(sections))
+    ran = set(names)
+    kept = [body for name, body in previous_sections(Path(args.out)).items() if name not in ran]
+    Path(args.out).write_text(header + "\n".join(sections + kept))
     print(f"wrote {args.out}")
     return 1 if failed else 0
 
