@@ -20,7 +20,12 @@ Bars:
   1.25 × at the small one (10× the episodes);
 * ``pplkit record`` end to end (process start, env construction, stepping, journaling and
   writing the file: its wall time) ≥ 0.6 × a raw ``env.step`` loop with precomputed
-  actions, measured in this run (before and after the record of the large size; median).
+  actions, measured in this run (median of rounds between the stages). The precomputed
+  actions are the recorded ones, replayed from the episodes' seeds in one env (the same
+  physics: Meta-World's contacts make a policy's trajectories dearer to simulate than the
+  uniform random actions of bench_record's raw loop, which is shown too). On a shared
+  machine wall rates drift; the CPU-time ratio (steps per CPU second of the record process
+  against those of the replay) is shown beside the wall one.
 
 Run: ``python -m benchmarks.bench_scale [--quick] [--sizes 250,2500] [--work DIR]``
 (``make bench-scale``; 10–20 minutes on 2 cores at full size). ``--quick``: 25 and 250
@@ -107,15 +112,48 @@ def build(episodes: int, args: argparse.Namespace, folder: Path, env: dict[str, 
     }
 
 
-def raw_rate(task: str, steps: int) -> float:
-    """Wall steps/s of one env stepped with precomputed actions (bench_record's raw loop)."""
+def raw_rate(task: str, steps: int) -> tuple[float, float]:
+    """(wall, CPU) steps/s of one env stepped with uniform random precomputed actions (bench_record's raw loop)."""
     from benchmarks.bench_record import raw_loop
 
-    return raw_loop(task, steps, 0)[0]
+    return raw_loop(task, steps, 0)
 
 
-def table(results: list[dict[str, object]], raw: float) -> tuple[str, list[str]]:
-    """The figures as a plain-text table and the bar lines."""
+def replay_rate(rollouts: Path, steps: int) -> tuple[float, float]:
+    """(wall, CPU) steps/s of one env replaying the first recorded episodes' actions (≥ ``steps`` steps) from their seeds.
+
+    Meta-World's reset ignores seeds: the env is seeded with ``episodes/seed`` before
+    ``reset()``, as the recorder did, so the replay simulates exactly the recorded physics.
+    """
+    import h5py
+
+    from pplkit.envs import EnvDescription, make_env
+
+    with h5py.File(rollouts, "r") as f:
+        desc = EnvDescription.from_json(f.attrs["env_description"])
+        lengths = f["episodes/length"][()]
+        n = int(np.searchsorted(np.cumsum(lengths), steps) + 1)
+        seeds, lengths = f["episodes/seed"][:n], lengths[:n]
+        actions = f["steps/actions"][:int(lengths.sum())]
+    env = make_env(desc)
+    t, c = time.perf_counter(), time.process_time()
+    lo = 0
+    for seed, length in zip(seeds.tolist(), lengths.tolist()):
+        if desc.source == "metaworld":
+            env.unwrapped.seed(seed)
+            env.reset()
+        else:
+            env.reset(seed=seed)
+        for a in actions[lo:lo + length]:
+            env.step(a)
+        lo += length
+    rates = lo / (time.perf_counter() - t), lo / (time.process_time() - c)
+    env.close()
+    return rates
+
+
+def table(results: list[dict[str, object]], raw: tuple[float, float], uniform: tuple[float, float]) -> tuple[str, list[str]]:
+    """The figures as a plain-text table and the bar lines; ``raw``/``uniform``: (wall, CPU) steps/s of the two raw loops."""
     small, large = results[0], results[-1]
     head = ["stage", *[f"{r['episodes']} ep: wall s / CPU s / peak MiB" for r in results], "peak × "]
     rows = []
@@ -131,18 +169,31 @@ def table(results: list[dict[str, object]], raw: float) -> tuple[str, list[str]]
         rows.append([name, *cells, f"{growth:.2f}"])
     for f in ("rollouts", "labels", "dataset"):
         rows.append([f"{f}.h5 size", *[f"{r['sizes'][f] / 1e6:,.1f} MB" for r in results], ""])
+    lines = _columns(head, rows)
+    rows = []
     for r in results:
-        e2e = r["steps"] / r["stages"]["record"]["wall"]
-        rows.append([f"record {r['episodes']} ep steps/s", f"end to end {e2e:,.0f} ({e2e / raw:.2f}× raw)",
-                     f"stepping loop {r['record_loop']:,.0f} ({r['record_loop'] / raw:.2f}× raw)", ""][:len(head)])
-    widths = [max(len(str(row[i])) if i < len(row) else 0 for row in [head, *rows]) for i in range(len(head))]
-    lines = ["  ".join(str(c).ljust(w) for c, w in zip(row, widths)).rstrip() for row in [head, *rows]]
+        rec = r["stages"]["record"]
+        e2e, e2e_cpu = r["steps"] / rec["wall"], r["steps"] / (rec["user"] + rec["sys"])
+        rows.append([f"{r['episodes']} episodes", f"{e2e:,.0f}", f"{e2e / raw[0]:.2f}", f"{e2e_cpu:,.0f}", f"{e2e_cpu / raw[1]:.2f}",
+                     f"{r['record_loop']:,.0f}", f"{r['record_loop'] / raw[0]:.2f}"])
+    rows.append(["raw env.step, recorded actions replayed", f"{raw[0]:,.0f}", "1.00", f"{raw[1]:,.0f}", "1.00", "", ""])
+    rows.append(["raw env.step, uniform random actions", f"{uniform[0]:,.0f}", f"{uniform[0] / raw[0]:.2f}",
+                 f"{uniform[1]:,.0f}", f"{uniform[1] / raw[1]:.2f}", "", ""])
+    lines += ["", "pplkit record end to end (process start, env build, stepping, journal, file write), steps/s:"]
+    lines += _columns(["record", "wall steps/s", "× raw", "CPU steps/s", "CPU × raw", "stepping loop", "× raw"], rows)
     e2e_large = large["steps"] / large["stages"]["record"]["wall"]
+    cpu_large = large["steps"] / (large["stages"]["record"]["user"] + large["stages"]["record"]["sys"])
     bars.append(f"bar: peak memory of every stage ≤ {MEMORY_BAR} × from {small['episodes']} to {large['episodes']} episodes: "
                 f"worst {worst:.2f}× — {'met' if worst <= MEMORY_BAR else 'NOT met'}")
-    bars.append(f"bar: record end to end ≥ {RECORD_BAR} × raw env.step ({raw:,.0f} steps/s): "
-                f"{e2e_large / raw:.2f}× at {large['episodes']} episodes — {'met' if e2e_large / raw >= RECORD_BAR else 'NOT met'}")
+    bars.append(f"bar: record end to end ≥ {RECORD_BAR} × raw env.step of the same actions: {e2e_large / raw[0]:.2f}× wall "
+                f"({cpu_large / raw[1]:.2f}× in CPU time) at {large['episodes']} episodes — "
+                f"{'met' if e2e_large / raw[0] >= RECORD_BAR else 'NOT met'}")
     return "\n".join(lines), bars
+
+
+def _columns(head: list[str], rows: list[list[str]]) -> list[str]:
+    widths = [max(len(str(row[i])) if i < len(row) else 0 for row in [head, *rows]) for i in range(len(head))]
+    return ["  ".join(str(c).ljust(w) for c, w in zip(row, widths)).rstrip() for row in [head, *rows]]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,21 +220,27 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.segments // 2} sparse pairs, score advantage (N = {args.value_samples}); files in {work}", flush=True)
     started = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     cpu0 = os.times()
-    raws = [raw_rate(args.task, args.raw_steps)]
+    uniform = [raw_rate(args.task, args.raw_steps)]
+    replays = []
     results = []
     try:
         for n in sizes:
             results.append(build(n, args, work / f"e{n}", env))
-            raws.append(raw_rate(args.task, args.raw_steps))
+            for _ in range(2 if n == sizes[-1] else 1):
+                replays.append(replay_rate(work / f"e{n}" / "rollouts.h5", args.raw_steps))
+                uniform.append(raw_rate(args.task, args.raw_steps))
     finally:
         if not args.keep and args.work is None:
             shutil.rmtree(work, ignore_errors=True)
-    raw = float(np.median(raws))
+    raw = tuple(float(x) for x in np.median(np.array(replays), axis=0))
+    uni = tuple(float(x) for x in np.median(np.array(uniform), axis=0))
     cpu1 = os.times()
-    text, bars = table(results, raw)
+    text, bars = table(results, raw, uni)
     print()
-    print(f"CPL-scale build, {args.task} ({started}); raw env.step {raw:,.0f} steps/s (median of {len(raws)} rounds "
-          f"of {args.raw_steps:,} steps: {', '.join(f'{x:,.0f}' for x in raws)})")
+    print(f"CPL-scale build, {args.task} ({started}); raw env.step of the recorded actions {raw[0]:,.0f} steps/s wall, "
+          f"{raw[1]:,.0f} per CPU s (median of {len(replays)} rounds of ≥ {args.raw_steps:,} steps: "
+          f"{', '.join(f'{x[0]:,.0f}' for x in replays)}); of uniform random actions {uni[0]:,.0f} wall, {uni[1]:,.0f} CPU "
+          f"({len(uniform)} rounds)")
     print(text)
     print("\n".join(bars))
     children = (cpu1.children_user + cpu1.children_system) - (cpu0.children_user + cpu0.children_system)
