@@ -442,8 +442,10 @@ def label_rollouts(
     # Hold the output for the whole run: a second labeller of the same --out fails now, not
     # after its critic pass, and never races the first one's write.
     with claim_output(out):
-        # per-step arrays stay on disk: the critic pass reads the rows of covered steps in slabs
-        rollouts = read_rollouts(rollouts_path, lazy=True)
+        # Per-step arrays stay on disk: the critic pass reads the rows of covered steps in slabs.
+        # Units of an executor outside this process (Ray) get the arrays themselves, as before:
+        # a worker on another node cannot open this file.
+        rollouts = read_rollouts(rollouts_path, lazy=executor is None or executor.in_process)
         try:
             labels = build_labels(rollouts, oracle, config, rollouts_path=str(rollouts_path.resolve()), progress=progress,
                                   executor=executor)
