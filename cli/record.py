@@ -57,6 +57,8 @@ def record(
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted recording of --out (same arguments)."),
     compression: str = typer.Option("none", "--compression", help="HDF5 compression: none | gzip | lzf."),
     task: str | None = typer.Option(None, "--task", "--env", help="Environment, for --policies random without a zoo."),
+    sim_state: bool = typer.Option(True, "--sim-state/--no-sim-state",
+                                   help="Store each step's simulator state (MuJoCo envs), so steps can be restored and rendered."),
 ) -> None:
     """Record rollouts of behaviour policies, every step tagged with policy id and exact log-prob.
 
@@ -128,7 +130,7 @@ def record(
         result = record_rollouts(
             desc, behaviours, episodes=episodes, steps=steps, seed=seed, max_episode_steps=max_episode_steps,
             num_envs=num_envs, out=out, resume=resume, compression=None if compression == "none" else compression,
-            progress=on_progress,
+            progress=on_progress, sim_state=sim_state,
         )
         if started:
             bar.update(task_id, completed=total)

@@ -63,3 +63,43 @@ def test_spec_round_trips_through_attributes_and_refuses_other_models():
 
 def test_classic_control_envs_have_no_simulator_state():
     assert sim_state_spec(make_env(describe_env("Pendulum-v1", seed=0))) is None
+
+
+@pytest.mark.parametrize("env_id", ["button-press-v3", "HalfCheetah-v5"])
+def test_recorded_files_restore_any_step(env_id, tmp_path):
+    from pplkit.record.recorder import random_behaviour, record_rollouts, scripted_behaviour
+    from pplkit.storage.rollouts import read_rollouts
+
+    desc = describe_env(env_id, max_episode_steps=60)
+    probe = make_env(desc)
+    behaviour = scripted_behaviour(desc, sigma=0.3) if env_id.endswith("-v3") else random_behaviour(probe.action_space)
+    record_rollouts(desc, behaviour, episodes=3, seed=4, num_envs=2, out=tmp_path / "r.h5")
+    r = read_rollouts(tmp_path / "r.h5")
+    assert r.sim_state is not None and r.sim_state.dtype == np.float64
+    spec = SimStateSpec.from_attrs(r.sim_state_spec)
+    assert r.sim_state.shape == (r.n_steps, spec.size) and spec == sim_state_spec(probe)
+    env = make_env(r.env)  # the file's own description: its seed and time limit
+    rng = np.random.default_rng(0)
+    for i in rng.choice(r.n_steps, size=10, replace=False):
+        e = int(r.episode[i])
+        restore_step(env, spec, r.sim_state[i], r.observations[i], int(r.timestep[i]), reset_seed=int(r.episode_seed[e]))
+        obs, reward, term, trunc, info = env.step(r.actions[i])
+        last = i == r.episode_offset[e] + r.episode_length[e] - 1
+        want = r.final_observation[e] if last else r.observations[i + 1]
+        np.testing.assert_array_equal(np.asarray(obs, np.float32), want)
+        assert np.float32(reward) == r.rewards[i] and (term, trunc) == (r.terminations[i], r.truncations[i])
+        assert bool(info.get("success", False)) == r.success[i]
+
+
+def test_sim_state_is_optional_and_absent_without_mujoco(tmp_path):
+    from pplkit.record.recorder import random_behaviour, record_rollouts
+    from pplkit.storage.rollouts import read_rollouts
+
+    pendulum = describe_env("Pendulum-v1", max_episode_steps=20)
+    record_rollouts(pendulum, random_behaviour(make_env(pendulum).action_space), episodes=2, out=tmp_path / "p.h5")
+    assert read_rollouts(tmp_path / "p.h5").sim_state is None
+    cheetah = describe_env("HalfCheetah-v5", max_episode_steps=20)
+    record_rollouts(cheetah, random_behaviour(make_env(cheetah).action_space), episodes=2, out=tmp_path / "c.h5",
+                    sim_state=False)
+    r = read_rollouts(tmp_path / "c.h5")
+    assert r.sim_state is None and "sim_state" not in r.attrs

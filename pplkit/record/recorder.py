@@ -54,6 +54,8 @@ from pplkit.record.policies import (
     behaviour_policy_id,
     make_policy,
 )
+from pplkit.record.sim_state import SimStateSpec, sim_state_spec
+from pplkit.record.sim_state import capture as capture_sim_state
 from pplkit.storage.atomic import check_output_path
 from pplkit.storage.h5 import RowBlocks
 from pplkit.storage.rollouts import POLICY_KINDS, PolicyRecord, Rollouts, read_rollouts, write_rollouts
@@ -269,9 +271,10 @@ def episode_streams(seed: int, policy_id: str, episode: int) -> tuple[int, torch
 class _Slot:
     """One env of the batch and the episode it is recording (growable per-step buffers)."""
 
-    def __init__(self, env: gym.Env, obs_dim: int, act_dim: int, capacity: int) -> None:
+    def __init__(self, env: gym.Env, obs_dim: int, act_dim: int, capacity: int, sim: SimStateSpec | None = None) -> None:
         self.env = env
         self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.sim_spec = sim
         self.episode = -1
         self._alloc(capacity)
 
@@ -285,9 +288,11 @@ class _Slot:
         self.log_prob = np.empty(capacity, np.float32)
         self.mean = np.empty((capacity, self.act_dim), np.float32)
         self.log_std = np.empty((capacity, self.act_dim), np.float32)
+        self.sim = np.empty((capacity, self.sim_spec.size if self.sim_spec else 0), np.float64)
 
     def _grow(self) -> None:
-        old = {k: getattr(self, k) for k in ("obs", "actions", "rewards", "term", "trunc", "success", "log_prob", "mean", "log_std")}
+        old = {k: getattr(self, k) for k in ("obs", "actions", "rewards", "term", "trunc", "success", "log_prob", "mean",
+                                             "log_std", "sim")}
         self._alloc(2 * len(self.rewards))
         for k, v in old.items():
             getattr(self, k)[: len(v)] = v
@@ -333,6 +338,8 @@ class _Slot:
             self.log_prob[t] = log_prob
         self.mean[t] = mean
         self.log_std[t] = log_std
+        if self.sim_spec is not None:  # the state s_t was observed in, before the step changes it
+            capture_sim_state(self.env, self.sim_spec, self.sim[t])
         nxt, reward, terminated, truncated, info = self.env.step(action)
         self.rewards[t] = reward
         self.term[t] = terminated
@@ -364,12 +371,14 @@ class _Slot:
             "terminated": np.bool_(self.term[T - 1]), "truncated": np.bool_(self.trunc[T - 1]),
             "final_observation": self.current.copy(), "goal": goal, "length": np.int64(T),
         }
+        if self.sim_spec is not None:
+            out["sim_state"] = self.sim[:T].copy()
         self.episode = -1
         return out
 
 
-def _chunk_spec(obs_dim: int, act_dim: int) -> dict[str, tuple[tuple[int, ...] | None, str]]:
-    return {
+def _chunk_spec(obs_dim: int, act_dim: int, sim_dim: int = 0) -> dict[str, tuple[tuple[int, ...] | None, str]]:
+    return {**({"sim_state": ((-1, sim_dim), "float64")} if sim_dim else {}),
         "observations": ((-1, obs_dim), "float32"), "actions": ((-1, act_dim), "float32"),
         "rewards": ((-1,), "float32"), "terminations": ((-1,), "bool"), "truncations": ((-1,), "bool"),
         "success": ((-1,), "bool"), "log_prob": ((-1,), "float32"), "dist_mean": ((-1, act_dim), "float32"),
@@ -452,7 +461,7 @@ def _check_spaces(env: gym.Env, desc: EnvDescription, behaviours: Sequence[Behav
 
 
 def _manifest(desc: EnvDescription, behaviours: Sequence[Behaviour], episodes: int | None, steps: int | None,
-              seed: int, num_envs: int) -> dict[str, Any]:
+              seed: int, num_envs: int, sim: SimStateSpec | None = None) -> dict[str, Any]:
     # Identity of each policy: id, kind, checkpoint hash, noise (not the path: a moved zoo
     # may resume; not the zoo's success measurement: it does not change the arrays).
     policies = [{"id": b.record.id, "kind": b.record.kind, "checkpoint_sha256": b.record.checkpoint_sha256,
@@ -464,6 +473,7 @@ def _manifest(desc: EnvDescription, behaviours: Sequence[Behaviour], episodes: i
             "policies": policies,
             "episodes": episodes, "steps": steps, "seed": seed, "num_envs": num_envs, "seeding": SEEDING,
             "noise_block": NOISE_BLOCK,
+            "sim_state": sim.to_attrs() if sim else None,  # a resume must store the same states
         },
     }
 
@@ -533,8 +543,10 @@ class _Recorder:
 
     def __init__(self, desc: EnvDescription, behaviours: list[Behaviour], first_env: gym.Env, store: _Store, *,
                  episodes: int | None, steps: int | None, seed: int, num_envs: int,
-                 progress: Callable[[RecordProgress], None] | None, first: int = 0) -> None:
+                 progress: Callable[[RecordProgress], None] | None, first: int = 0,
+                 sim: SimStateSpec | None = None) -> None:
         self.desc, self.behaviours, self.store = desc, behaviours, store
+        self.sim = sim
         self.episodes, self.steps, self.seed, self.num_envs = episodes, steps, seed, num_envs
         self.first = first
         self.progress = progress
@@ -580,7 +592,7 @@ class _Recorder:
         shared = {p: executor.share(self.behaviours[p]) for p in sorted({p for p, _, _ in chunks})}
         units = [
             Unit(f"record {self.behaviours[p].record.id} episodes {first}-{'' if stop is None else stop - 1}", record_chunk,
-                 (self.desc, shared[p], first, stop, self.steps, self.seed, self.num_envs))
+                 (self.desc, shared[p], first, stop, self.steps, self.seed, self.num_envs, self.sim is not None))
             for p, first, stop in chunks
         ]
 
@@ -646,7 +658,7 @@ class _Recorder:
         if self.slots[j] is None:
             if self.envs[j] is None:
                 self.envs[j] = make_env(self.desc)
-            self.slots[j] = _Slot(self.envs[j], self.obs_dim, self.act_dim, self.desc.max_episode_steps or 1000)
+            self.slots[j] = _Slot(self.envs[j], self.obs_dim, self.act_dim, self.desc.max_episode_steps or 1000, self.sim)
         return self.slots[j]
 
     def _run_policy(self, p: int) -> None:
@@ -748,6 +760,7 @@ def record_rollouts(
     progress: Callable[[RecordProgress], None] | None = None,
     command: str | None = None,
     executor: Executor | None = None,
+    sim_state: bool = True,
 ) -> RecordResult:
     """Record ``episodes`` episodes (or ≥ ``steps`` steps of whole episodes) per behaviour policy.
 
@@ -763,6 +776,8 @@ def record_rollouts(
         executor: record the missing episodes as units of ``executor`` (:mod:`pplkit.executor`):
             chunks of whole batches of one policy (:func:`record_chunk`), written to the
             journal here as they arrive; the output is the same file, bit for bit.
+        sim_state: store each step's simulator state (``steps/sim_state``, MuJoCo envs only;
+            :mod:`pplkit.record.sim_state`) so that any step can be restored and rendered.
     """
     t_start = time.perf_counter()
     behaviours = [behaviours] if isinstance(behaviours, Behaviour) else list(behaviours)
@@ -782,25 +797,26 @@ def record_rollouts(
     _check_spaces(first_env, desc, behaviours)
     obs_dim = int(first_env.observation_space.shape[0])
     _check_sizes(desc, behaviours, episodes, steps, obs_dim, int(first_env.action_space.shape[0]), out_path, num_envs)
-    spec = _chunk_spec(obs_dim, int(first_env.action_space.shape[0]))
-    manifest = _manifest(desc, behaviours, episodes, steps, seed, num_envs)
+    sim = sim_state_spec(first_env) if sim_state else None
+    spec = _chunk_spec(obs_dim, int(first_env.action_space.shape[0]), sim.size if sim else 0)
+    manifest = _manifest(desc, behaviours, episodes, steps, seed, num_envs, sim)
 
     with contextlib.ExitStack() as stack:
         journal = stack.enter_context(Journal.open(out_path, manifest, resume=resume)) if out_path is not None else None
         store = _Store(journal, spec)
         recorder = _Recorder(desc, behaviours, first_env, store, episodes=episodes, steps=steps, seed=seed,
-                             num_envs=num_envs, progress=progress)
+                             num_envs=num_envs, progress=progress, sim=sim)
         if executor is None:
             recorder.run()
         else:
             recorder.run_units(executor)
         content = None
         if out_path is None:
-            rollouts = _assemble(recorder.order(), store.get, behaviours, desc, first_env, obs_dim)
+            rollouts = _assemble(recorder.order(), store.get, behaviours, desc, first_env, obs_dim, sim=sim)
             stats = _stats(rollouts, behaviours)
         else:
             streamed = _assemble(recorder.order(), store.get, behaviours, desc, first_env, obs_dim,
-                                 table=recorder.episode_table)
+                                 table=recorder.episode_table, sim=sim)
             try:
                 content = write_rollouts(out_path, streamed, compression=compression, command=command,
                                          extra_attrs={"record_config": manifest["args"], "log_prob_units": LOG_PROB_UNITS})
@@ -818,7 +834,7 @@ def record_rollouts(
 
 
 def record_chunk(desc: EnvDescription, behaviour: Behaviour, first: int, stop: int | None, steps: int | None,
-                 seed: int, num_envs: int) -> dict[int, dict[str, np.ndarray]]:
+                 seed: int, num_envs: int, sim_state: bool = True) -> dict[int, dict[str, np.ndarray]]:
     """Episodes ``first … stop−1`` of one behaviour (``steps`` mode: whole episodes until ``steps``), by index.
 
     One unit of a recording run by an executor; ``desc`` is the recording's env (seed and
@@ -828,8 +844,9 @@ def record_chunk(desc: EnvDescription, behaviour: Behaviour, first: int, stop: i
     if first % num_envs:
         raise ValueError(f"chunk start {first} is not a multiple of num_envs {num_envs}")
     store = _Store(None, {})
-    recorder = _Recorder(desc, [behaviour], make_env(desc), store, episodes=stop, steps=steps, seed=seed,
-                         num_envs=num_envs, progress=None, first=first)
+    env = make_env(desc)
+    recorder = _Recorder(desc, [behaviour], env, store, episodes=stop, steps=steps, seed=seed,
+                         num_envs=num_envs, progress=None, first=first, sim=sim_state_spec(env) if sim_state else None)
     recorder.run()
     return {k: arrays for (_, k), arrays in sorted(store.memory.items())}
 
@@ -842,7 +859,8 @@ STEP_KEYS = ("observations", "actions", "rewards", "terminations", "truncations"
 
 def _assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, np.ndarray]], behaviours: Sequence[Behaviour],
               desc: EnvDescription, env: gym.Env, obs_dim: int,
-              table: dict[tuple[int, int], dict[str, np.ndarray]] | None = None) -> Rollouts:
+              table: dict[tuple[int, int], dict[str, np.ndarray]] | None = None,
+              sim: SimStateSpec | None = None) -> Rollouts:
     """Concatenate episodes (policy-major, then episode index) into flat columnar arrays.
 
     With ``table`` (the episodes' :data:`EPISODE_KEYS`, by (policy row, episode)), the
@@ -858,7 +876,11 @@ def _assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, 
     T = int(lengths.sum())
     act_dim = int(env.action_space.shape[0])
     widths = {"observations": obs_dim, "actions": act_dim, "dist_mean": act_dim, "dist_log_std": act_dim}
-    dtypes = {"terminations": bool, "truncations": bool, "success": bool}
+    dtypes: dict[str, Any] = {"terminations": bool, "truncations": bool, "success": bool}
+    step_keys = STEP_KEYS
+    if sim is not None:
+        step_keys = (*STEP_KEYS, "sim_state")
+        widths["sim_state"], dtypes["sim_state"] = sim.size, np.float64
 
     def cat(key: str, dtype: Any, width: int | None = None) -> np.ndarray:
         if not parts:
@@ -866,19 +888,19 @@ def _assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, 
         return np.concatenate([a[key] for a in parts]).astype(dtype, copy=False)
 
     if table is None:
-        steps: dict[str, Any] = {key: cat(key, dtypes.get(key, np.float32), widths.get(key)) for key in STEP_KEYS}
+        steps: dict[str, Any] = {key: cat(key, dtypes.get(key, np.float32), widths.get(key)) for key in step_keys}
         steps["episode"] = np.repeat(np.arange(E, dtype=np.int32), lengths)
         steps["timestep"] = (np.arange(T, dtype=np.int64) - np.repeat(offsets, lengths)).astype(np.int32)
         steps["policy"] = np.repeat(policy_of_episode, lengths)
     else:
-        columns = {key: ((T, widths[key]) if key in widths else (T,), dtypes.get(key, np.float32)) for key in STEP_KEYS}
+        columns = {key: ((T, widths[key]) if key in widths else (T,), dtypes.get(key, np.float32)) for key in step_keys}
         columns.update({"episode": ((T,), np.int32), "timestep": ((T,), np.int32), "policy": ((T,), np.int32)})
 
         def blocks() -> Any:
             for e, (p, k) in enumerate(order):
                 a = get(p, k)
                 n = int(lengths[e])
-                block = {key: np.asarray(a[key]).astype(columns[key][1], copy=False) for key in STEP_KEYS}
+                block = {key: np.asarray(a[key]).astype(columns[key][1], copy=False) for key in step_keys}
                 block["episode"] = np.full(n, e, dtype=np.int32)
                 block["timestep"] = np.arange(n, dtype=np.int32)
                 block["policy"] = np.full(n, p, dtype=np.int32)
@@ -902,6 +924,7 @@ def _assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, 
         policies=[b.record for b in behaviours],
         env=desc, observation_space=env.observation_space, action_space=env.action_space,
         has_success=has_success_signal(desc),
+        sim_state_spec=sim.to_attrs() if sim is not None else None,
     )
 
 

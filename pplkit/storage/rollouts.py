@@ -11,6 +11,7 @@ file of any number of steps can be labelled, checked and copied in bounded memor
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -102,6 +103,9 @@ class Rollouts:
     ``episode_policy (E,) int32``, ``episode_seed (E,) int64``, ``episode_return (E,) float64``,
     ``episode_success``/``episode_terminated``/``episode_truncated (E,) bool``,
     ``final_observation (E, obs_dim) float32``, ``goal (E, goal_dim) float32`` or ``None``.
+    MuJoCo envs: ``sim_state (T, sim_dim) float64``, the simulator state when each
+    observation was made, laid out as ``sim_state_spec`` says
+    (:class:`pplkit.record.sim_state.SimStateSpec` attributes); ``None`` otherwise.
     """
 
     observations: np.ndarray
@@ -131,6 +135,8 @@ class Rollouts:
     observation_space: gym.Space
     action_space: gym.Space
     has_success: bool
+    sim_state: np.ndarray | None = None
+    sim_state_spec: dict[str, Any] | None = None
     attrs: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     STEP_FIELDS = (
@@ -170,21 +176,24 @@ class Rollouts:
             raise PplkitError(f"no behaviour policy {policy_id!r} in these rollouts", f"known: {', '.join(ids)}")
         return ids.index(policy_id)
 
+    def _step_names(self) -> tuple[str, ...]:
+        return self.STEP_FIELDS + (("sim_state",) if self.sim_state is not None else ())
+
     @property
     def lazy(self) -> bool:
         """Whether per-step arrays are on-disk views (:func:`read_rollouts` with ``lazy=True``)."""
-        return any(isinstance(getattr(self, name), DiskArray) for name in self.STEP_FIELDS)
+        return any(isinstance(getattr(self, name), DiskArray) for name in self._step_names())
 
     def close(self) -> None:
         """Close the file behind on-disk views (a later read reopens it); nothing for in-memory arrays."""
-        for name in self.STEP_FIELDS:
+        for name in self._step_names():
             value = getattr(self, name)
             if isinstance(value, DiskArray):
                 value.handle.close()
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The schema's ``steps/*``, ``episodes/*`` and ``policies/*`` arrays."""
-        arrays = {f"steps/{name}": getattr(self, name) for name in self.STEP_FIELDS}
+        arrays = {f"steps/{name}": getattr(self, name) for name in self._step_names()}
         for attr, name in self.EPISODE_FIELDS.items():
             value = getattr(self, attr)
             if value is not None:
@@ -201,6 +210,7 @@ class Rollouts:
             "has_success": bool(self.has_success),
             "n_steps": self.n_steps,
             "n_episodes": self.n_episodes,
+            **({"sim_state": json.dumps(self.sim_state_spec, sort_keys=True)} if self.sim_state is not None else {}),
         }
 
     @classmethod
@@ -217,6 +227,13 @@ class Rollouts:
         fields = {name: arrays[f"steps/{name}"] for name in cls.STEP_FIELDS}
         for attr, name in cls.EPISODE_FIELDS.items():
             fields[attr] = arrays.get(f"episodes/{name}")
+        fields["sim_state"] = arrays.get("steps/sim_state")
+        if fields["sim_state"] is not None:
+            try:
+                fields["sim_state_spec"] = json.loads(attrs["sim_state"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise DatasetFileError(f"{path} has steps/sim_state but no valid sim_state attribute",
+                                       "the file is damaged or incomplete") from exc
         return cls(
             **fields,
             policies=policies_from_arrays(arrays),
@@ -267,6 +284,16 @@ def check_rollouts(r: Rollouts) -> list[str]:
     ids = r.policy_ids()
     if len(set(ids)) != len(ids):
         problems.append("policies/id: ids are not unique")
+    if r.sim_state is not None:
+        spec = r.sim_state_spec if isinstance(r.sim_state_spec, dict) else {}
+        try:
+            width = sum(int(s) for s in spec.get("sizes", []))
+        except (TypeError, ValueError):
+            width = -1
+        if len(r.sim_state.shape) != 2 or r.sim_state.shape[0] != T:
+            problems.append(f"steps/sim_state: shape {tuple(r.sim_state.shape)}, expected ({T}, sim_dim)")
+        elif width != r.sim_state.shape[1]:
+            problems.append("steps/sim_state: its width differs from the component sizes in the sim_state attribute")
     return problems
 
 

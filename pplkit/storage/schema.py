@@ -6,7 +6,7 @@ two in sync). Shapes use symbolic dimensions:
 
 * ``T`` steps, ``E`` episodes, ``P`` behaviour policies (rollouts and dataset files);
 * ``K`` segments, ``M`` pairs, ``L`` segment length (labels and dataset files);
-* ``obs_dim``, ``act_dim``, ``goal_dim`` from the stored spaces / arrays.
+* ``obs_dim``, ``act_dim``, ``goal_dim``, ``sim_dim`` from the stored spaces / arrays.
 
 File kinds: ``rollouts`` (``pplkit record``), ``labels`` (``pplkit label``) and ``dataset``
 (``pplkit export hdf5``: rollouts + labels in one self-contained file).
@@ -79,6 +79,9 @@ ARRAYS: tuple[ArraySpec, ...] = (
     _a("steps/dist_log_std", "float32", ("T", "act_dim"), "log pre-tanh action units",
        "log standard deviation of that Gaussian (sac: actor log-std; gaussian-noise: log sigma_n); NaN "
        "where none", STEP_KINDS),
+    _a("steps/sim_state", "float64", ("T", "sim_dim"), "MuJoCo state units",
+       "simulator state when s_t was observed (mj_getState; components and sizes in the root attribute "
+       "sim_state); MuJoCo envs only", STEP_KINDS, required=False),
     # ---- per episode (E rows)
     _a("episodes/offset", "int64", ("E",), "row", "first row of the episode in steps/*", STEP_KINDS),
     _a("episodes/length", "int32", ("E",), "steps", "number of steps of the episode", STEP_KINDS),
