@@ -110,7 +110,8 @@ class PreferenceDataset:
             except Exception as exc:  # noqa: BLE001 - damaged attribute storage
                 raise DatasetFileError(f"{self.path} is damaged ({type(exc).__name__}: {exc})", "re-create it") from exc
             disk_names = self._check_layout(f)
-        small = [n for n in disk_names if not self.lazy or not n.startswith(_ON_DISK_PREFIXES)]
+        # steps/sim_state (for restoring and rendering steps, never in a batch) stays on disk in both modes.
+        small = [n for n in disk_names if n != "steps/sim_state" and (not self.lazy or not n.startswith(_ON_DISK_PREFIXES))]
         arrays, attrs = read_arrays(self.path, kinds=("dataset",), names=small)
         self._arrays = arrays
         self.attrs = attrs

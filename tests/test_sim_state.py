@@ -103,3 +103,21 @@ def test_sim_state_is_optional_and_absent_without_mujoco(tmp_path):
                     sim_state=False)
     r = read_rollouts(tmp_path / "c.h5")
     assert r.sim_state is None and "sim_state" not in r.attrs
+
+
+def test_exports_carry_the_states_and_the_loader_leaves_them_on_disk(tmp_path):
+    from pplkit.export import export_hdf5
+    from pplkit.label.labeller import LabelConfig, label_rollouts
+    from pplkit.loader import load
+    from pplkit.record.recorder import random_behaviour, record_rollouts
+    from pplkit.storage.rollouts import read_rollouts
+
+    desc = describe_env("HalfCheetah-v5", max_episode_steps=80)
+    record_rollouts(desc, random_behaviour(make_env(desc).action_space), episodes=3, out=tmp_path / "r.h5")
+    label_rollouts(tmp_path / "r.h5", None, tmp_path / "l.h5", LabelConfig(scores=("reward",), segments=20, segment_length=16))
+    export_hdf5(tmp_path / "l.h5", tmp_path / "d.h5")
+    r, exported = read_rollouts(tmp_path / "r.h5"), read_rollouts(tmp_path / "d.h5")
+    np.testing.assert_array_equal(exported.sim_state, r.sim_state)
+    assert exported.sim_state_spec == r.sim_state_spec
+    ds = load(tmp_path / "d.h5")  # in RAM: batches never use the states, so they are not read in
+    assert "steps/sim_state" not in ds._arrays and ds.sample(4, 0)["obs_a"].shape == (4, 16, 17)
