@@ -189,6 +189,69 @@ def test_critic_split_equals_the_plain_critic(model):
             torch.testing.assert_close(fast(obs, acts), plain, rtol=1e-5, atol=1e-6)
 
 
+def _allocating_critic(model, obs, acts, reduce="mean"):
+    """CriticOnActions without its workspace (autograd on: every layer allocates, as before buffers)."""
+    from pplkit.label.scores import CriticOnActions
+
+    with torch.enable_grad():
+        return CriticOnActions(model, reduce)(obs, acts).detach()
+
+
+def test_critic_workspace_is_bit_identical_to_allocating_layers(model):
+    from pplkit.label.scores import CriticOnActions
+
+    gen = torch.Generator().manual_seed(1)
+    obs, acts = torch.randn((9, 3), generator=gen), torch.rand((9, 6, 1), generator=gen) * 2 - 1
+    for reduce in ("mean", "min"):
+        fast = CriticOnActions(model, reduce)
+        with torch.inference_mode():
+            got = fast(obs, acts)
+        assert fast.work.nbytes > 0  # the workspace was used, not the allocating path
+        assert torch.equal(got, _allocating_critic(model, obs, acts, reduce))
+
+
+def test_critic_workspace_is_reused_and_leaks_nothing_between_batches(model):
+    from pplkit.label.scores import CriticOnActions
+
+    gen = torch.Generator().manual_seed(2)
+    obs, acts = torch.randn((12, 3), generator=gen), torch.rand((12, 5, 1), generator=gen) * 2 - 1
+    critic = CriticOnActions(model, "mean")
+    with torch.inference_mode():
+        critic(obs[:10], acts[:10])
+        buffers = {k: b.data_ptr() for k, b in critic.work._buffers.items()}
+        assert len(buffers) == 2 and critic.work.nbytes == 2 * 10 * 5 * 32 * 4  # (B·M, 32) float32: layer 0, layer 2
+        for b in critic.work._buffers.values():
+            b.fill_(float("nan"))  # what a previous batch left must never reach a result
+        small = critic(obs[3:7], acts[3:7])
+        assert {k: b.data_ptr() for k, b in critic.work._buffers.items()} == buffers  # the same memory, not new
+        big = critic(obs, acts)  # larger than before: the buffers grow
+        assert critic.work.nbytes == 2 * 12 * 5 * 32 * 4
+    assert torch.equal(small, _allocating_critic(model, obs[3:7], acts[3:7]))
+    assert torch.equal(big, _allocating_critic(model, obs, acts))
+    assert not torch.isnan(small).any() and not torch.isnan(big).any()
+
+
+def test_values_are_bit_identical_with_and_without_the_workspace(model, monkeypatch):
+    """evaluate_values over several batches (the last one partial) gives the same floats as allocating layers."""
+    import pplkit.label.scores as scores
+
+    r = synthetic_rollouts(lengths=(40,), seed=4)
+    steps = np.arange(40)
+    unit = ActionScaler(r.action_space).scale(r.actions)
+    config = CriticConfig(value_samples=16, batch_size=17 * 7)  # 7 states a batch: 6 batches, the last of 5
+    reused = evaluate_values(model, ALPHA, r.observations, unit, steps, config)
+
+    class Allocating(scores.CriticOnActions):
+        def __call__(self, obs, actions):
+            with torch.enable_grad():
+                return super().__call__(obs, actions).detach()
+
+    monkeypatch.setattr(scores, "CriticOnActions", Allocating)
+    allocating = evaluate_values(model, ALPHA, r.observations, unit, steps, config)
+    for x, y in zip(reused, allocating):
+        np.testing.assert_array_equal(x, y)
+
+
 def test_values_do_not_depend_on_batching(model):
     r = synthetic_rollouts(lengths=(40,), seed=1)
     steps = np.arange(40)

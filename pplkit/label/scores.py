@@ -381,10 +381,62 @@ def kl_batch_states(config: CriticConfig) -> int:
     return max(1, config.batch_size // (config.kl_samples + 1))
 
 
-def _rest_of_mlp(q_net: torch.nn.Sequential, hidden: torch.Tensor) -> torch.Tensor:
-    """Layers 1… of an SB3 critic MLP; ReLUs in place on our own intermediate (saves a copy)."""
-    for layer in list(q_net)[1:]:
-        hidden = hidden.relu_() if type(layer) is torch.nn.ReLU else layer(hidden)
+class Workspace:
+    """Flat float buffers reused from batch to batch, so big intermediates are allocated once per pass.
+
+    Why: a critic batch of the default 65,536 (state, action) pairs has (65,536, 256) float32
+    hidden layers, 64 MiB each. glibc's ``malloc`` serves blocks above its mmap threshold
+    (at most 32 MiB) by ``mmap`` and returns them by ``munmap`` on free, so every batch got
+    fresh pages from the kernel: one page fault (and a kernel-zeroed 4 KiB page) per 4 KiB,
+    about one fault per (state, action) pair — a third of the pass's CPU time was system
+    time. Writing the layers into the same buffers (``out=``) runs the same kernels on the
+    same shapes, so the numbers are bit-identical; only the page faults go.
+
+    ``get(slot, rows, cols)`` is a contiguous ``(rows, cols)`` view at the start of the slot's
+    buffer (grown when too small; its old content is never read: every use overwrites it).
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[int, torch.Tensor] = {}
+
+    def get(self, slot: int, rows: int, cols: int, dtype: torch.dtype) -> torch.Tensor:
+        """A ``(rows, cols)`` tensor of ``dtype`` on the buffer of ``slot`` (content undefined)."""
+        n = rows * cols
+        buf = self._buffers.get(slot)
+        if buf is None or buf.dtype != dtype or buf.numel() < n:
+            buf = torch.empty(n, dtype=dtype)
+            self._buffers[slot] = buf
+        return buf[:n].view(rows, cols)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the buffers."""
+        return sum(b.numel() * b.element_size() for b in self._buffers.values())
+
+
+def _rest_of_mlp(q_net: torch.nn.Sequential, hidden: torch.Tensor, work: Workspace | None = None,
+                 slot: int = 0) -> torch.Tensor:
+    """Layers 1… of an SB3 critic MLP; ReLUs in place on our own intermediate (saves a copy).
+
+    With ``work``, every plain ``Linear`` but the last writes into a workspace buffer
+    (``torch.addmm(b, x, Wᵀ, out=…)``, what ``Linear`` computes, on the same shapes), alternating
+    between two slots other than ``slot``, the one ``hidden`` lives in; the last layer's small
+    output is a fresh tensor, so the twin critics' outputs never share a buffer.
+    """
+    layers = list(q_net)[1:]
+    for i, layer in enumerate(layers):
+        if type(layer) is torch.nn.ReLU:
+            hidden = hidden.relu_()
+        elif work is not None and type(layer) is torch.nn.Linear and i < len(layers) - 1:
+            slot = 2 if slot == 1 else 1
+            out = work.get(slot, hidden.shape[0], layer.out_features, hidden.dtype)
+            if layer.bias is not None:
+                hidden = torch.addmm(layer.bias, hidden, layer.weight.T, out=out)
+            else:
+                hidden = torch.mm(hidden, layer.weight.T, out=out)
+        else:
+            hidden = layer(hidden)
+            slot = -1
     return hidden
 
 
@@ -396,11 +448,17 @@ class CriticOnActions:
     once per state, not M times: the features, and the state part of each critic's first
     layer W [f; a] + b = (W_f f + b) + W_a a (an exact split of the same affine map; float32
     rounding differs by ~1e-7). Critics of another structure are called as they are.
+
+    The (B·M, H) hidden layers go into a :class:`Workspace` that lives as long as this object
+    (one pass of :func:`evaluate_values`), so batch after batch reuses the same memory instead
+    of asking the kernel for fresh pages (see :class:`Workspace`); with autograd on (a caller
+    outside ``inference_mode``/``no_grad``) it allocates as a plain forward does.
     """
 
     def __init__(self, model: Any, q_reduce: str) -> None:
         self.critic = model.critic
         self.q_reduce = q_reduce
+        self.work = Workspace()
         c = self.critic
         self.split = (hasattr(c, "q_networks") and hasattr(c, "extract_features") and hasattr(c, "features_extractor")
                       and type(c).forward.__qualname__ == "ContinuousCritic.forward")
@@ -414,6 +472,7 @@ class CriticOnActions:
         if not self.split:
             o = obs[:, None, :].expand(B, M, obs.shape[1]).reshape(B * M, obs.shape[1])
             return self._reduce(torch.cat(self.critic(o, flat_a), dim=1)).reshape(B, M)
+        work = None if torch.is_grad_enabled() else self.work  # out= does not take part in autograd
         features = self.critic.extract_features(obs, self.critic.features_extractor)  # (B, F)
         F = features.shape[1]
         outs = []
@@ -424,8 +483,13 @@ class CriticOnActions:
                 per_state = features @ w[:, :F].T  # (B, H): once per state
                 if first.bias is not None:
                     per_state = per_state + first.bias
-                hidden = (flat_a @ w[:, F:].T).view(B, M, -1).add_(per_state[:, None, :]).view(B * M, -1)
-                outs.append(_rest_of_mlp(q_net, hidden))
+                w_a = w[:, F:].T
+                if work is None:
+                    hidden = flat_a @ w_a
+                else:
+                    hidden = torch.mm(flat_a, w_a, out=work.get(0, B * M, w.shape[0], flat_a.dtype))
+                hidden = hidden.view(B, M, -1).add_(per_state[:, None, :]).view(B * M, -1)
+                outs.append(_rest_of_mlp(q_net, hidden, work, 0))
             else:
                 f = features[:, None, :].expand(B, M, F).reshape(B * M, F)
                 outs.append(q_net(torch.cat([f, flat_a], dim=1)))
