@@ -1,8 +1,9 @@
-"""Labelling: pplkit's per-step critic pass against CPL's per-segment procedure.
+"""Labelling: pplkit's per-step critic pass against CPL's per-segment procedure and a bare forward.
 
-Synthetic rollouts of button-press-v3 shape (obs 39, act 4, ``sac`` behaviour policy with
-stored pre-tanh parameters; 200 episodes × 500 steps) and an untrained 256×256 SB3 SAC as the
-oracle, so it runs anywhere. 20,000 segments of 64 steps, N = 64 value samples, ``advantage``.
+Part 1, work saved. Synthetic rollouts of button-press-v3 shape (obs 39, act 4, ``sac`` behaviour
+policy with stored pre-tanh parameters; 200 episodes × 500 steps) labelled by the shipped
+button-press-v3 oracle (``datasets/oracles/button-press-v3``, a 256×256 SB3 SAC, loaded as
+``pplkit label --oracle`` loads it). 20,000 segments of 64 steps, N = 64 value samples, ``advantage``.
 
 * CPL's procedure: V for every step of every segment — segments batched, each of their
   S·L steps (duplicates included) through the actor and N+1 critic evaluations, then
@@ -11,11 +12,39 @@ oracle, so it runs anywhere. 20,000 segments of 64 steps, N = 64 value samples, 
   scores from discounted suffix sums.
 
 Both draw the sampled actions from :class:`pplkit.label.scores.StepNoise` (keyed by step), so their
-scores must agree to float32 rounding. Also: (state, action) throughput of pplkit's pass
-against a bare forward pass ``model.critic(obs, act)`` of the same critic at the same batch.
+scores must agree to float32 rounding.
 
-Bars (benchmarks/README.md, "Speed bars"): ≥ 10× faster than CPL's procedure with the same scores; throughput
-≥ 0.7× the bare forward pass.
+Part 2, speed of the critic pass. (state, action) pairs per second of the pass as ``pplkit label``
+runs it — :func:`pplkit.label.scores.evaluate_values`, the function ``compute_scores`` calls, at
+the default ``--batch-size`` 65,536 and N = 64 — against a bare ``model.critic(obs, act)``
+forward of the same critic on batches of 16,384 pairs, in alternating rounds on the same pair
+count (median), each with wall, user and system seconds (``resource.getrusage``) and minor page
+faults. Then ``pplkit label --score advantage`` end to end through the CLI's own function
+(:func:`pplkit.label.labeller.label_rollouts`) on 100 episodes × 500 steps with 5,000 segments
+of 64, its critic pass timed the same way.
+
+Threads: whatever ``pplkit label`` gets. The CLI never sets torch's thread count, so the pass
+runs on torch's default: ``OMP_NUM_THREADS`` (or ``MKL_NUM_THREADS``) where set, else one thread
+per physical core (2 on the 2-core development machine); this benchmark leaves it alone too
+(``--threads`` overrides both).
+
+What the system time was (found with ``getrusage`` page-fault counts, ``perf stat -e
+page-faults`` and ``strace -c -f``): page faults. A batch of 65,536 pairs has (65,536, 256)
+float32 hidden layers, 64 MiB each, four per batch (two layers × twin critics). glibc's malloc
+serves blocks above its mmap threshold (at most 32 MiB) with a fresh ``mmap`` and hands them
+back with ``munmap`` on free, so every batch took ~65,000 page faults of kernel-zeroed 4 KiB
+pages — about one fault per (state, action) pair, a quarter to a third of the pass's CPU time as
+system time (part 3 on the 2-core machine: 3,143,592 faults, 11.3 s sys of 46.4 s CPU). The
+hidden layers now go into buffers reused from batch to batch
+(:class:`pplkit.label.scores.Workspace`, ``torch.addmm(…, out=…)``: the same kernels on the same
+shapes, bit-identical scores): 32,762 faults (the buffers' first touch), 0.1 s sys. Not the
+cause: float64 → float32 copies (the observations are float32 already), StepNoise pages (64 KiB
+each), thread oversubscription (futex waits cost wall time, not system time). The bare forward
+keeps some of the same cost (16 MiB layers, malloc trims and re-faults them), so its own system
+time is shown too.
+
+Bars (benchmarks/README.md, "Speed bars"): ≥ 10× faster than CPL's procedure with the same scores;
+the critic pass ≥ 0.9× the bare forward's (s, a)/s (wall clock, median of alternating rounds).
 
     python -m benchmarks.bench_label [--quick]
 """
@@ -23,9 +52,14 @@ Bars (benchmarks/README.md, "Speed bars"): ≥ 10× faster than CPL's procedure 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import os
+import resource
 import statistics
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -113,27 +147,148 @@ def bare_forward(model, pairs: int, batch: int) -> float:
     return time.process_time() - t
 
 
-def throughput_ratio(model, rollouts, config, states: int, rounds: int) -> tuple[float, float, float]:
-    """Median over alternating rounds of (ours, bare) (s,a)/s on the same work; returns (ours, bare, ratio).
+ORACLE = Path(__file__).resolve().parent.parent / "datasets" / "oracles" / "button-press-v3"
+BARE_BATCH = 16384
 
-    Alternating the two in short rounds, timed in CPU seconds of this process, keeps other load
-    on the machine from favouring either.
-    """
+
+@dataclasses.dataclass
+class Usage:
+    """Wall, user and system seconds and minor page faults of one timed piece of work of ``pairs`` (s, a)."""
+
+    pairs: int
+    wall: float
+    user: float
+    sys: float
+    faults: int
+
+    @property
+    def rate(self) -> float:
+        """(s, a) per wall-clock second."""
+        return self.pairs / self.wall
+
+    @property
+    def cpu_rate(self) -> float:
+        """(s, a) per CPU second (user + system) of this process."""
+        return self.pairs / max(self.user + self.sys, 1e-9)
+
+
+class Meter:
+    """``with Meter(pairs) as m: …`` → ``m.usage``: perf_counter and getrusage(RUSAGE_SELF) around the block."""
+
+    def __init__(self, pairs: int) -> None:
+        self.pairs = pairs
+        self.usage: Usage | None = None
+
+    def __enter__(self) -> Meter:
+        self._r = resource.getrusage(resource.RUSAGE_SELF)
+        self._t = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        t = time.perf_counter() - self._t
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        self.usage = Usage(self.pairs, t, r.ru_utime - self._r.ru_utime, r.ru_stime - self._r.ru_stime,
+                           r.ru_minflt - self._r.ru_minflt)
+
+
+def label_threads() -> tuple[int, str]:
+    """torch's thread count here and where it comes from — what ``pplkit label`` runs on (it never sets it)."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        if os.environ.get(var):
+            return torch.get_num_threads(), f"{var}={os.environ[var]}"
+    return torch.get_num_threads(), "torch's default: one per physical core"
+
+
+def bare_rounds(model, pairs: int, batch: int = BARE_BATCH) -> Usage:
+    """``model.critic(obs, act)`` on ``pairs`` random (s, a) in batches of ``batch``, timed."""
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn((batch, 39), generator=gen)
+    act = torch.rand((batch, 4), generator=gen) * 2 - 1
+    with torch.inference_mode(), Meter(pairs) as m:
+        done = 0
+        while done < pairs:
+            n = min(batch, pairs - done)
+            model.critic(obs[:n], act[:n])
+            done += n
+    return m.usage
+
+
+def pass_rounds(model, alpha: float, rollouts, steps: np.ndarray, config) -> Usage:
+    """The critic pass of ``pplkit label`` at ``steps``: :func:`evaluate_values`, as ``estimate_steps`` calls it, timed."""
     from pplkit.label.scores import evaluate_values
+    from pplkit.record.policies import ActionScaler
 
+    unit = ActionScaler(rollouts.action_space).scale(rollouts.actions)
+    with Meter(len(steps) * (config.value_samples + 1)) as m:
+        evaluate_values(model, alpha, rollouts.observations, unit, steps, config)
+    return m.usage
+
+
+def value_batch(config) -> int:
+    """States per batch of the critic pass."""
+    from pplkit.label.scores import value_batch_states
+
+    return value_batch_states(config)
+
+
+def alternating(model, alpha: float, rollouts, config, states: int, rounds: int) -> tuple[list[Usage], list[Usage]]:
+    """``rounds`` × (critic pass on ``states`` steps, bare forward on the same pair count), alternating."""
     steps = np.arange(states)
     pairs = states * (config.value_samples + 1)
-    ours, bare, ratios = [], [], []
-    bare_forward(model, config.batch_size, config.batch_size)  # warm-up
+    bare_rounds(model, BARE_BATCH)  # warm-up
+    pass_rounds(model, alpha, rollouts, steps[:value_batch(config)], config)
+    ours, bare = [], []
     for _ in range(rounds):
-        t = time.process_time()
-        evaluate_values(model, 0.0, rollouts.observations, rollouts.actions, steps, config)
-        o = pairs / (time.process_time() - t)
-        b = pairs / bare_forward(model, pairs, config.batch_size)
-        ours.append(o)
-        bare.append(b)
-        ratios.append(o / b)
-    return statistics.median(ours), statistics.median(bare), statistics.median(ratios)
+        ours.append(pass_rounds(model, alpha, rollouts, steps, config))
+        bare.append(bare_rounds(model, pairs))
+    return ours, bare
+
+
+def label_end_to_end(oracle, episodes: int, steps: int, segments: int, length: int, seed: int) -> tuple[dict, Usage, Usage]:
+    """``pplkit label --score advantage`` through the CLI's function on synthetic rollouts written to a file.
+
+    Returns the file's ``critic_pass`` stats, the critic pass's usage (``estimate_steps``, the
+    whole pass, timed around) and the whole call's.
+    """
+    import pplkit.label.scores as scores
+    from pplkit.label.labeller import LabelConfig, label_rollouts
+    from pplkit.storage.rollouts import write_rollouts
+
+    rollouts = synthetic_rollouts(episodes, steps, seed)
+    config = LabelConfig(scores=("advantage",), segments=segments, segment_length=length, value_samples=64, seed=seed)
+    passes: list[Usage] = []
+    inner = scores.estimate_steps
+
+    def timed(*args, **kwargs):  # the whole critic pass, as compute_scores calls it
+        with Meter(0) as m:
+            out = inner(*args, **kwargs)
+        m.usage.pairs = out.stats.critic_pairs
+        passes.append(m.usage)
+        return out
+
+    with tempfile.TemporaryDirectory(prefix="bench-label-") as tmp:
+        path = Path(tmp) / "rollouts.h5"
+        write_rollouts(path, rollouts)
+        scores.estimate_steps = timed
+        try:
+            with Meter(0) as whole:
+                labels = label_rollouts(path, oracle, Path(tmp) / "labels.h5", config)
+        finally:
+            scores.estimate_steps = inner
+    stats = labels.attrs["critic_pass"]
+    whole.usage.pairs = stats["critic_pairs"]
+    return stats, passes[0], whole.usage
+
+
+def _row(name: str, u: Usage) -> str:
+    return (f"{name:<44} {u.wall:>7.2f} {u.user:>7.2f} {u.sys:>7.2f} {u.faults:>10,} {u.pairs:>11,} "
+            f"{u.rate:>12,.0f} {u.cpu_rate:>12,.0f}")
+
+
+def _median_usage(us: list[Usage]) -> Usage:
+    med = statistics.median
+    return Usage(us[0].pairs, med(u.wall for u in us), med(u.user for u in us), med(u.sys for u in us),
+                 int(med(u.faults for u in us)))
 
 
 def main() -> int:
@@ -142,58 +297,91 @@ def main() -> int:
     parser.add_argument("--value-samples", type=int, default=64)
     parser.add_argument("--batch-size", type=int, default=65536, help="(state, action) pairs per critic forward")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads (default: as pplkit label, torch's own count)")
+    parser.add_argument("--skip-cpl", action="store_true", help="leave out part 1 (CPL's procedure, most of the run time)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    from stable_baselines3 import SAC
-
+    from pplkit.label.labeller import LabelConfig, load_label_oracle
     from pplkit.label.scores import CriticConfig, compute_scores
     from pplkit.label.segments import sample_segments
 
+    threads, why = label_threads()
+    if args.threads:
+        why = "--threads"
+    oracle = load_label_oracle(LabelConfig(scores=("advantage",)), ORACLE)  # as pplkit label --oracle loads it
+    model = oracle.model
     episodes, steps, K, L = (20, 250, 1000, 64) if args.quick else (200, 500, 20000, 64)
     N = args.value_samples
     rollouts = synthetic_rollouts(episodes, steps, args.seed)
-    model = SAC("MlpPolicy", ShapeEnv(), policy_kwargs=dict(net_arch=[256, 256]), seed=args.seed, device="cpu")
-    model.policy.set_training_mode(False)
-    segments = sample_segments(rollouts.episode_offset, rollouts.episode_length, rollouts.episode_policy,
-                               rollouts.policy_ids(), K, L, np.random.default_rng(args.seed))
     config = CriticConfig(gamma=0.99, value_samples=N, batch_size=args.batch_size, seed=args.seed)
-    print(f"rollouts: {episodes} episodes × {steps} steps (obs 39, act 4), {K} segments of {L}, N = {N}, "
-          f"256×256 SAC critic, torch {torch.__version__} ({torch.get_num_threads()} threads), batch {args.batch_size} (s,a)")
+    print(f"oracle: {ORACLE.relative_to(ORACLE.parent.parent.parent)} ({oracle.id}, 256×256 SB3 SAC); torch {torch.__version__}, "
+          f"{threads} threads ({why}); critic batch {args.batch_size:,} (s,a) = {value_batch(config):,} states × {N + 1}")
+    ok = True
 
-    t, c = time.perf_counter(), time.process_time()
-    scores, stats = compute_scores(["advantage"], rollouts, segments, model=model, alpha=0.0, config=config)
-    ours_s, ours_cpu = time.perf_counter() - t, time.process_time() - c
-    ours = scores["advantage"].values
+    if not args.skip_cpl:
+        print(f"\n## 1. work saved: {episodes} episodes × {steps} steps (obs 39, act 4), {K:,} segments of {L}, N = {N}")
+        segments = sample_segments(rollouts.episode_offset, rollouts.episode_length, rollouts.episode_policy,
+                                   rollouts.policy_ids(), K, L, np.random.default_rng(args.seed))
+        t, c = time.perf_counter(), time.process_time()
+        scores, stats = compute_scores(["advantage"], rollouts, segments, model=model, alpha=0.0, config=config)
+        ours_s, ours_cpu = time.perf_counter() - t, time.process_time() - c
+        ours = scores["advantage"].values
+        t, c = time.perf_counter(), time.process_time()
+        ref = cpl_per_segment(model, rollouts, segments, 0.99, N, args.seed, args.batch_size)
+        ref_s, ref_cpu = time.perf_counter() - t, time.process_time() - c
+        ref_pairs = K * L * (N + 1)
+        diff = float(np.max(np.abs(ours - ref)))
+        scale = float(np.max(np.abs(ref)))
+        print(f"\n{'method':<42} {'wall s':>8} {'CPU s':>8} {'(s,a) evaluated':>16} {'speed-up wall':>14} {'speed-up CPU':>13}")
+        print(f"{'CPL per-segment (V at every segment step)':<42} {ref_s:>8.2f} {ref_cpu:>8.2f} {ref_pairs:>16,} {1.0:>14.2f} {1.0:>13.2f}")
+        print(f"{'pplkit (distinct steps + suffix sums)':<42} {ours_s:>8.2f} {ours_cpu:>8.2f} {stats.critic_pairs:>16,} "
+              f"{ref_s / ours_s:>14.2f} {ref_cpu / ours_cpu:>13.2f}")
+        print(f"\ndistinct covered steps: {stats.value_states:,} of {rollouts.n_steps:,}; segment steps: {K * L:,} "
+              f"({K * L / stats.value_states:.1f}× reuse)")
+        print(f"max |score difference| vs CPL's procedure: {diff:.2e} (scores up to {scale:.2f})")
+        # CPU time of this process: robust to other load on a shared machine (wall time shown too).
+        speedup = ref_cpu / ours_cpu
+        same = diff <= 1e-4 * max(1.0, scale)
+        print(f"\nbar: same scores (≤ 1e-4 relative): {'met' if same else 'NOT met'}")
+        print(f"bar: ≥ 10× faster than CPL's per-segment procedure: {speedup:.1f}× in CPU time ({ref_s / ours_s:.1f}× wall) — "
+              f"{'met' if speedup >= 10 else 'NOT met'}")
+        ok = same and speedup >= 10
 
-    t, c = time.perf_counter(), time.process_time()
-    ref = cpl_per_segment(model, rollouts, segments, 0.99, N, args.seed, args.batch_size)
-    ref_s, ref_cpu = time.perf_counter() - t, time.process_time() - c
-    ref_pairs = K * L * (N + 1)
+    states = min(rollouts.n_steps, (2 if args.quick else 8) * value_batch(config))
+    rounds = 3 if args.quick else 7
+    print(f"\n## 2. speed of the critic pass: {rounds} alternating rounds of {states:,} states × {N + 1} = "
+          f"{states * (N + 1):,} (s,a), {threads} threads")
+    ours, bare = alternating(model, float(oracle.alpha), rollouts, config, states, rounds)
+    ratios = [o.rate / b.rate for o, b in zip(ours, bare)]
+    cpu_ratios = [o.cpu_rate / b.cpu_rate for o, b in zip(ours, bare)]
+    ratio, cpu_ratio = statistics.median(ratios), statistics.median(cpu_ratios)
+    head = (f"\n{'(median of rounds)':<44} {'wall s':>7} {'user s':>7} {'sys s':>7} {'faults':>10} {'(s,a)':>11} "
+            f"{'(s,a)/s':>12} {'(s,a)/CPU s':>12}")
+    print(head)
+    print(_row("pplkit critic pass (evaluate_values)", _median_usage(ours)))
+    print(_row(f"bare model.critic(obs, act), batch {BARE_BATCH:,}", _median_usage(bare)))
+    print(f"ratio pass / bare per round: wall {', '.join(f'{r:.2f}' for r in ratios)} (median {ratio:.2f}); "
+          f"CPU {', '.join(f'{r:.2f}' for r in cpu_ratios)} (median {cpu_ratio:.2f})")
 
-    ours_rate, bare, ratio = throughput_ratio(model, rollouts, config, states=min(rollouts.n_steps, 8 * (args.batch_size // (N + 1))),
-                                              rounds=3 if args.quick else 5)
-    diff = float(np.max(np.abs(ours - ref)))
-    scale = float(np.max(np.abs(ref)))
+    e_ep, e_steps, e_K = (20, 250, 1000) if args.quick else (100, 500, 5000)
+    print(f"\n## 3. pplkit label --score advantage end to end (label_rollouts, the CLI's function): "
+          f"{e_ep} episodes × {e_steps} steps, {e_K:,} segments of {L}, N = 64, {threads} threads")
+    stats, critic, whole = label_end_to_end(oracle, e_ep, e_steps, e_K, L, args.seed)
+    bare_rate = _median_usage(bare).rate
+    print(head)
+    print(_row("critic pass (estimate_steps)", critic))
+    print(_row("whole label_rollouts call", whole))
+    reported = stats["critic_pairs"] / stats["critic_seconds"]
+    print(f"label reports: critic pass {stats['value_states']:,} distinct states, {stats['critic_pairs']:,} (s,a) in "
+          f"{stats['critic_seconds']:.1f} s ({reported:,.0f}/s) = {reported / bare_rate:.2f}× the bare forward's median")
+    print(f"page faults in the critic pass: {critic.faults:,} = {critic.faults / critic.pairs:.3f} per (s,a) "
+          f"(fresh 64 MiB hidden layers every batch, before the reused buffers: ≈ 1 per (s,a), ~⅓ of the CPU as system time)")
 
-    print(f"\n{'method':<42} {'wall s':>8} {'CPU s':>8} {'(s,a) evaluated':>16} {'speed-up wall':>14} {'speed-up CPU':>13}")
-    print(f"{'CPL per-segment (V at every segment step)':<42} {ref_s:>8.2f} {ref_cpu:>8.2f} {ref_pairs:>16,} {1.0:>14.2f} {1.0:>13.2f}")
-    print(f"{'pplkit (distinct steps + suffix sums)':<42} {ours_s:>8.2f} {ours_cpu:>8.2f} {stats.critic_pairs:>16,} "
-          f"{ref_s / ours_s:>14.2f} {ref_cpu / ours_cpu:>13.2f}")
-    print(f"\nthroughput, alternating rounds on the same work (median): pplkit critic pass {ours_rate:,.0f} (s,a)/s, "
-          f"bare model.critic(obs, act) {bare:,.0f} (s,a)/s (per CPU second), ratio {ratio:.2f}")
-    print(f"\ndistinct covered steps: {stats.value_states:,} of {rollouts.n_steps:,}; segment steps: {K * L:,} "
-          f"({K * L / stats.value_states:.1f}× reuse)")
-    print(f"max |score difference| vs CPL's procedure: {diff:.2e} (scores up to {scale:.2f})")
-    # CPU time of this process: robust to other load on a shared machine (wall time shown too).
-    speedup = ref_cpu / ours_cpu
-    same = diff <= 1e-4 * max(1.0, scale)
-    print(f"\nbar: same scores (≤ 1e-4 relative): {'met' if same else 'NOT met'}")
-    print(f"bar: ≥ 10× faster than CPL's per-segment procedure: {speedup:.1f}× in CPU time ({ref_s / ours_s:.1f}× wall) — "
-          f"{'met' if speedup >= 10 else 'NOT met'}")
-    print(f"bar: (state, action) throughput ≥ 0.7× a bare critic forward: {ratio:.2f}× — {'met' if ratio >= 0.7 else 'NOT met'}")
-    ok = same and speedup >= 10 and ratio >= 0.7
+    print(f"\nbar: critic pass ≥ 0.9× a bare critic(obs, act) forward of {BARE_BATCH:,} (wall (s,a)/s, median of rounds): "
+          f"{ratio:.2f}× — {'met' if ratio >= 0.9 else 'NOT met'}")
+    ok = ok and ratio >= 0.9
     return 0 if ok else 1
 
 
