@@ -279,3 +279,52 @@ def test_labelling_a_4x_larger_file_does_not_take_4x_the_memory(tmp_path):
     # scalars of the reward score (rewards as float64, their discounted sums): under a fifth of it
     assert growth < 0.2 * (sizes[160] - sizes[40]), (small, large, sizes)
     assert large < 0.3 * sizes[160], (large, sizes[160])
+
+
+# ---------------------------------------------------------------- the recorder streams its journal
+
+
+def _record(n: int, out: Path | None, steps: int = 100):
+    from pplkit.envs import make_env
+    from pplkit.record.recorder import random_behaviour, record_rollouts
+
+    space = make_env("Pendulum-v1").action_space
+    return record_rollouts("Pendulum-v1", random_behaviour(space), episodes=n, max_episode_steps=steps, num_envs=4, seed=3,
+                           out=out)
+
+
+def test_recording_to_a_file_streams_the_journal_and_equals_recording_in_memory(tmp_path, monkeypatch):
+    monkeypatch.setattr(h5, "WRITE_BLOCK_BYTES", 1000)  # several episodes' chunks per write, not aligned
+    on_disk = _record(9, tmp_path / "r.h5")
+    in_memory = _record(9, None)
+    assert on_disk.rollouts.lazy and not in_memory.rollouts.lazy
+    expected = {name: array_sha256(a) for name, a in in_memory.rollouts.to_arrays().items()}
+    assert on_disk.content_sha256 == content_sha256(expected)
+    assert {name: array_sha256(np.asarray(a)) for name, a in on_disk.rollouts.to_arrays().items()} == expected
+    assert [(s.episodes, s.steps, s.successes) for s in on_disk.stats] == [(s.episodes, s.steps, s.successes) for s in in_memory.stats]
+    np.testing.assert_allclose([s.mean_log_prob for s in on_disk.stats], [s.mean_log_prob for s in in_memory.stats], rtol=1e-12)
+
+
+def test_recording_4x_the_episodes_to_a_file_does_not_take_4x_the_memory(tmp_path, monkeypatch):
+    import tracemalloc
+
+    import pplkit.storage.rollouts as rollouts_mod
+
+    # the constant bounds (8 MiB writes, 16 MiB file images, 256k-row checks) exceed these
+    # small recordings: make them smaller, so what is left is what grows with the episodes
+    monkeypatch.setattr(h5, "WRITE_BLOCK_BYTES", 16 << 10, raising=False)
+    monkeypatch.setattr(h5, "STREAMED_IN_MEMORY_MAX_BYTES", 0, raising=False)
+    monkeypatch.setattr(h5, "IN_MEMORY_MAX_BYTES", 0)
+    monkeypatch.setattr(rollouts_mod, "CHECK_BLOCK_ROWS", 1024, raising=False)
+    _record(2, tmp_path / "warm.h5", 400)  # imports and first-use allocations out of the way
+    peaks = {}
+    for n in (10, 40):
+        tracemalloc.start()
+        _record(n, tmp_path / f"r{n}.h5", 400)
+        peaks[n] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    step_bytes = {n: sum(np.asarray(v).nbytes for k, v in read_rollouts(tmp_path / f"r{n}.h5").to_arrays().items()
+                         if k.startswith("steps/")) for n in peaks}
+    # assembling the arrays (and the file image) grows by several times the steps' bytes; the
+    # journal streamed into the file grows only by the episode table
+    assert peaks[40] - peaks[10] < 0.25 * (step_bytes[40] - step_bytes[10]), (peaks, step_bytes)

@@ -912,7 +912,9 @@ def _stats(r: Rollouts, behaviours: Sequence[Behaviour]) -> list[PolicyStats]:
     finite = np.ones(P, dtype=bool)
     policy_steps = np.bincount(np.asarray(r.episode_policy, dtype=np.int64), weights=np.asarray(r.episode_length, np.float64),
                                minlength=P).astype(np.int64)
-    block = 1 << 18
+    import pplkit.storage.rollouts as rollouts_module
+
+    block = rollouts_module.CHECK_BLOCK_ROWS
     for lo in range(0, r.n_steps, block):
         pol = np.asarray(r.policy[lo:lo + block], dtype=np.int64)
         lp = np.asarray(r.log_prob[lo:lo + block], dtype=np.float64)
