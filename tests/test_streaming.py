@@ -328,3 +328,25 @@ def test_recording_4x_the_episodes_to_a_file_does_not_take_4x_the_memory(tmp_pat
     # assembling the arrays (and the file image) grows by several times the steps' bytes; the
     # journal streamed into the file grows only by the episode table
     assert peaks[40] - peaks[10] < 0.25 * (step_bytes[40] - step_bytes[10]), (peaks, step_bytes)
+
+
+def test_a_damaged_file_read_through_views_raises_dataset_file_errors_and_is_left_closed(tmp_path):
+    r = synthetic_rollouts(lengths=(300, 280))
+    write_rollouts(tmp_path / "r.h5", r, compression="gzip")
+    with h5py.File(tmp_path / "r.h5", "r") as f:
+        info = f["steps/observations"].id.get_chunk_info(1)
+    with open(tmp_path / "r.h5", "r+b") as handle:  # garble the second chunk's deflate stream
+        handle.seek(info.byte_offset + 2)
+        handle.write(b"\xff" * 16)
+    lazy = read_rollouts(tmp_path / "r.h5", lazy=True)  # the checks read only the integer columns
+    np.testing.assert_array_equal(lazy.observations[:256], r.observations[:256])
+    with pytest.raises(DatasetFileError, match="is damaged .*steps/observations"):
+        lazy.observations[np.array([3, 300])]
+    lazy.close()
+    # a failed lazy read closes the file it opened: it can be opened for writing at once
+    with h5py.File(tmp_path / "r.h5", "a") as f:
+        f["steps/episode"][5] = 1
+    with pytest.raises(DatasetFileError, match="steps/episode"):
+        read_rollouts(tmp_path / "r.h5", lazy=True)
+    with h5py.File(tmp_path / "r.h5", "a"):
+        pass

@@ -23,7 +23,7 @@ from pplkit.errors import DatasetFileError, PplkitError
 from pplkit.storage.checksums import ArrayHasher, array_sha256, content_sha256
 from pplkit.storage.h5 import open_h5, read_arrays, read_attr
 from pplkit.storage.labels import Labels, read_labels
-from pplkit.storage.rollouts import Rollouts, check_rollouts, read_rollouts
+from pplkit.storage.rollouts import Rollouts, check_rollouts, close_views, read_rollouts
 from pplkit.storage.views import DiskArray, gather
 
 
@@ -116,6 +116,14 @@ def read_verified_rollouts(path: Path, expected_sha256: str | None, labels_path:
     ``lazy``: per-step arrays stay on disk (hashed in blocks); see :func:`read_rollouts`.
     """
     arrays, attrs = read_arrays(path, kinds=("rollouts",), lazy=("steps/",) if lazy else ())
+    try:
+        return _verified(path, arrays, attrs, expected_sha256, labels_path)
+    finally:  # hashing opened the file: close it (views reopen on the next read), also on an error
+        close_views(arrays)
+
+
+def _verified(path: Path, arrays: dict[str, Any], attrs: dict[str, Any], expected_sha256: str | None,
+              labels_path: Path) -> tuple[Rollouts, str]:
     digest = content_sha256({name: stored_array_sha256(a) for name, a in arrays.items()})
     stored = attrs.get("content_sha256")
     if stored is not None and stored != digest:

@@ -270,6 +270,13 @@ def check_rollouts(r: Rollouts) -> list[str]:
     return problems
 
 
+def close_views(arrays: dict[str, Any]) -> None:
+    """Close the files behind any on-disk views among ``arrays`` (they reopen on the next read)."""
+    for value in arrays.values():
+        if isinstance(value, DiskArray):
+            value.handle.close()
+
+
 def _readable(values: Any) -> bool:
     """Whether a column can be read back (an array or an on-disk view; not a write-only array source)."""
     return not is_source(values) or isinstance(values, DiskArray)
@@ -321,6 +328,8 @@ def read_rollouts(path: Path | str, *, lazy: bool = False) -> Rollouts:
     except (PplkitError, KeyError, ValueError, TypeError, IndexError) as exc:
         # damaged tables (unknown policy kind, missing column, negative lengths ...)
         raise DatasetFileError(f"{path} is damaged ({getattr(exc, 'message', exc)})", "run pplkit validate") from exc
+    finally:  # the checks opened the file: close it (a view reopens it when read), never leave it open on an error
+        close_views(arrays)
     if problems:
         raise DatasetFileError(f"{path}: {problems[0]}", "the file is damaged; run pplkit validate")
     return rollouts

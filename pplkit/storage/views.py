@@ -113,15 +113,27 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
     def _ds(self) -> h5py.Dataset:
         return self.handle.file[self.name]
 
+    def _read(self, key: Any) -> np.ndarray:
+        """``dataset[key]``; a damaged file raises :class:`~pplkit.errors.DatasetFileError`, as reading it whole would."""
+        from pplkit.errors import DatasetFileError
+
+        try:
+            return self._ds[key]
+        except DatasetFileError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - damaged chunks raise OSError, ValueError, ...
+            raise DatasetFileError(f"{self.handle.path} is damaged ({type(exc).__name__} reading {self.name}: {exc})",
+                                   "re-create it, or restore a copy") from exc
+
     def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
-        out = self._ds[()] if self.shape[0] else np.zeros(self.shape, self.dtype)
+        out = self._read(()) if self.shape[0] else np.zeros(self.shape, self.dtype)
         return out if dtype is None else out.astype(dtype, copy=False)
 
     # ---- reads
     def blocks(self, rows: int = SLAB_ROWS) -> Iterator[np.ndarray]:
         """The rows in order, ``rows`` at a time."""
         for lo in range(0, self.shape[0], rows):
-            yield self._ds[lo:min(self.shape[0], lo + rows)]
+            yield self._read(slice(lo, min(self.shape[0], lo + rows)))
 
     def __getitem__(self, key: Any) -> Any:
         rest: tuple[Any, ...] = ()
@@ -131,10 +143,10 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
             i = int(key) + (self.shape[0] if int(key) < 0 else 0)
             if not 0 <= i < self.shape[0]:
                 raise IndexError(f"index {int(key)} is out of bounds for {self.name} with {self.shape[0]} rows")
-            out = self._ds[i]
+            out = self._read(i)
         elif isinstance(key, slice):
             lo, hi, step = key.indices(self.shape[0])
-            out = self._ds[lo:hi] if step == 1 else (self._ds[lo:hi:step] if step > 0 else self[np.arange(lo, hi, step)])
+            out = self._read(slice(lo, hi, step)) if step > 0 else self[np.arange(lo, hi, step)]
         elif key is Ellipsis:
             out = np.asarray(self)
         else:
@@ -168,7 +180,6 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
         if flat.size:
             unique, inverse = np.unique(flat, return_inverse=True)
             values = np.empty((unique.size, *self.shape[1:]), dtype=self.dtype)
-            ds = self._ds
             # cut where rows jump by more than GAP_ROWS, and wherever a slab would exceed SLAB_ROWS
             cuts = np.flatnonzero(np.diff(unique) > GAP_ROWS) + 1
             bounds = np.concatenate([[0], cuts, [unique.size]]).astype(np.int64)
@@ -177,7 +188,7 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
                     lo = int(unique[a])
                     c = a + int(np.searchsorted(unique[a:b], lo + SLAB_ROWS))
                     hi = int(unique[c - 1]) + 1
-                    values[a:c] = ds[lo:hi][unique[a:c] - lo]
+                    values[a:c] = self._read(slice(lo, hi))[unique[a:c] - lo]
                     a = c
             out[:] = values[inverse.ravel()]
         return out.reshape(rows.shape + self.shape[1:])
