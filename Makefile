@@ -63,8 +63,8 @@ bench-learning: install-test
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.bench_learning $(BENCH_LEARNING_ARGS)
 
 # A build at CPL's scale: record → label → export → load of 250 and 2,500 episodes × 500 steps of
-# button-press-v3 (20,000 segments, 10,000 sparse pairs); time and peak memory per stage (10–20 min
-# on 2 cores; too long for make bench). BENCH_SCALE_ARGS=--quick for a short version.
+# button-press-v3 (20,000 segments, 10,000 sparse pairs); time and peak memory per stage (about an
+# hour on 2 cores, the record of 1.25 M steps most of it; too long for make bench). BENCH_SCALE_ARGS=--quick for a short version.
 BENCH_SCALE_ARGS ?=
 bench-scale: install-test
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.bench_scale $(BENCH_SCALE_ARGS)

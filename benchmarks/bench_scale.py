@@ -28,7 +28,7 @@ Bars:
   against those of the replay) is shown beside the wall one.
 
 Run: ``python -m benchmarks.bench_scale [--quick] [--sizes 250,2500] [--work DIR]``
-(``make bench-scale``; 10–20 minutes on 2 cores at full size). ``--quick``: 25 and 250
+(``make bench-scale``; about an hour on 2 cores at full size, the record of 1.25 M steps most of it). ``--quick``: 25 and 250
 episodes, 2,000 segments, for testing the script.
 """
 
