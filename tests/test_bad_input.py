@@ -98,7 +98,7 @@ def test_export_on_a_full_tmpfs(inputs, tmpfs, free_kb):
     assert leftovers(tmpfs) == [] and digest_tree(inputs) == before
 
 
-@pytest.mark.parametrize("free_kb", [90, 40, 10])
+@pytest.mark.parametrize("free_kb", [60, 40, 10])
 def test_record_on_a_full_tmpfs_then_resume(inputs, tmpfs, free_kb):
     fill_to(tmpfs, free_kb)
     args = ["record", "--zoo", str(inputs / "zoo"), "--policies", "0.2", "--episodes", "3", "--max-episode-steps", "200",
