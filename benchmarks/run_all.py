@@ -12,6 +12,7 @@ import argparse
 import datetime as dt
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -44,7 +45,8 @@ def previous_sections(path: Path) -> dict[str, str]:
     except OSError:
         return {}
     found: dict[str, str] = {}
-    parts = text.split("\n## ")
+    # Split at the sections' own headings only: a benchmark's output may print "## " lines too.
+    parts = re.split(r"\n## (?=bench_\w+\n)", text)
     for part in parts[1:]:
         name = part.split("\n", 1)[0].strip()
         if name.startswith("bench_"):
