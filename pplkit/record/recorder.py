@@ -54,7 +54,7 @@ from pplkit.record.policies import (
     behaviour_policy_id,
     make_policy,
 )
-from pplkit.record.sim_state import SimStateSpec, sim_state_spec
+from pplkit.record.sim_state import SimStateSpec, replay_reset, sim_state_spec
 from pplkit.record.sim_state import capture as capture_sim_state
 from pplkit.storage.atomic import check_output_path
 from pplkit.storage.h5 import RowBlocks
@@ -300,14 +300,8 @@ class _Slot:
     def start(self, episode: int, seed: int, policy_id: str, policy: BehaviourPolicy, metaworld: bool) -> np.ndarray:
         """Reset for ``episode``; return its first observation (obs_dim,) float32."""
         env_seed, self.generator = episode_streams(seed, policy_id, episode)
-        if metaworld:
-            # Meta-World ignores reset(seed=...): re-seed its RNG, which picks the task (goal).
-            self.env.unwrapped.seed(env_seed)
-            obs, _ = self.env.reset()
-            self.reset_seed = env_seed  # replay: env.unwrapped.seed(seed), then reset()
-        else:
-            obs, _ = self.env.reset(seed=env_seed)
-            self.reset_seed = env_seed
+        obs = replay_reset(self.env, env_seed, metaworld)  # the reset a replay repeats (episodes/seed)
+        self.reset_seed = env_seed
         self.policy = policy
         self.episode = episode
         self.t = 0

@@ -111,9 +111,13 @@ def is_metaworld(env: gym.Env) -> bool:
     return hasattr(env.unwrapped, "curr_path_length") and hasattr(env.unwrapped, "_prev_obs")
 
 
-def replay_reset(env: gym.Env, seed: int) -> np.ndarray:
-    """Reset ``env`` as the recorder did for an episode with reset seed ``seed``; return the first observation."""
-    if is_metaworld(env):
+def replay_reset(env: gym.Env, seed: int, metaworld: bool | None = None) -> np.ndarray:
+    """Reset ``env`` for the episode of reset seed ``seed``; return its first observation.
+
+    The recorder resets every episode with this, so a replay reproduces it. ``metaworld``:
+    whether ``env`` is a Meta-World task (``None``: tell from the env, :func:`is_metaworld`).
+    """
+    if is_metaworld(env) if metaworld is None else metaworld:
         # Meta-World ignores reset(seed=...): its RNG, re-seeded, picks the task and placements.
         env.unwrapped.seed(int(seed))
         obs, _ = env.reset()

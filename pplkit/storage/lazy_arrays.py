@@ -37,10 +37,7 @@ def _in_order_offset(ds: h5py.Dataset) -> int | None:
     if ds.chunks is None:
         offset = ds.id.get_offset()
         return None if offset is None else int(offset)
-    if ds.compression is not None or ds.shuffle or ds.fletcher32 or ds.scaleoffset is not None:
-        return None
-    plist = ds.id.get_create_plist()
-    if plist.get_nfilters():
+    if ds.id.get_create_plist().get_nfilters():  # compression, shuffle, checksums … are all filters
         return None
     c = int(ds.chunks[0])
     if tuple(ds.chunks[1:]) != tuple(ds.shape[1:]):
@@ -49,16 +46,10 @@ def _in_order_offset(ds: h5py.Dataset) -> int | None:
     if ds.id.get_num_chunks() != n_chunks:
         return None  # unallocated chunks (fill value) are not in the file
     chunk_bytes = c * int(np.prod(ds.shape[1:], dtype=np.int64)) * ds.dtype.itemsize
-    first = None
-    for i in range(n_chunks):
-        info = ds.id.get_chunk_info_by_coord((i * c,) + (0,) * (ds.ndim - 1))
-        if info.byte_offset is None or info.filter_mask:
-            return None
-        if first is None:
-            first = int(info.byte_offset)
-        elif int(info.byte_offset) != first + i * chunk_bytes:
-            return None
-    return first
+    offsets = [ds.id.get_chunk_info_by_coord((i * c,) + (0,) * (ds.ndim - 1)).byte_offset for i in range(n_chunks)]
+    if offsets[0] is None or any(o != offsets[0] + i * chunk_bytes for i, o in enumerate(offsets)):
+        return None
+    return int(offsets[0])
 
 
 class OnDiskArray:
