@@ -458,7 +458,10 @@ def _check_after_kill(trial: TrialResult, work: Workload, folder: Path, referenc
             fail(f"half file at a final name: {problem}")
         elif rel in reference and content_digest(folder / rel) != reference[rel]:
             fail(f"{rel} appeared with arrays that differ from the reference")
-    journal = [p for p in folder.rglob(".*.parts") if p.is_dir()]
+    # Only a journal with its manifest can be resumed: a kill while a finished journal is being
+    # removed (manifest first, see Journal.remove) leaves chunks the next run rightly drops,
+    # next to an output file that is already complete.
+    journal = [p for p in folder.rglob(".*.parts") if p.is_dir() and (p / "manifest.json").exists()]
     trial.journaled = sum(len(list(j.glob("p*-e*.npz"))) for j in journal)
     left = leftovers(folder)
     if state["exited_rc"] is not None:

@@ -208,6 +208,10 @@ def resolve_dims(shapes: Mapping[str, tuple[int, ...]]) -> tuple[dict[str, int],
                 problems.append(f"{name}: expected shape {spec.shape}, found {tuple(shape)}")
                 continue
             for symbol, size in zip(spec.shape, shape):
+                if symbol.isdigit():  # a fixed size (3 colour channels)
+                    if size != int(symbol):
+                        problems.append(f"{name}: dimension {len(dims)} is {size}, expected {symbol}")
+                    continue
                 if symbol in dims and dims[symbol] != size:
                     problems.append(f"{name}: dimension {symbol} is {size}, other arrays say {dims[symbol]}")
                 else:
@@ -225,6 +229,9 @@ def chunk_rows(name: str, array: np.ndarray) -> int:
 
 
 def _chunk_rows(name: str, shape: tuple[int, ...], dtype: np.dtype) -> int:
+    spec = spec_for(name)
+    if spec is not None and spec.chunk_rows:
+        return spec.chunk_rows
     if name.startswith("steps/"):
         return STEP_CHUNK_ROWS
     row_bytes = max(1, int(np.prod(shape[1:], dtype=np.int64)) * np.dtype(dtype).itemsize)
@@ -432,7 +439,7 @@ def write_h5(
         assert spec is not None
         if kind not in spec.kinds:
             raise ValueError(f"array {name!r} does not belong in a {kind} file")
-    missing = [s.name for s in specs_for_kind(kind) if s.required and "*" not in s.name and s.name not in data]
+    missing = [s.name for s in specs_for_kind(kind) if s.is_required(kind) and "*" not in s.name and s.name not in data]
     if missing:
         raise ValueError(f"{kind} file lacks required arrays {missing}")
     _, problems = resolve_dims({n: tuple(a.shape) for n, a in data.items()})
@@ -470,9 +477,10 @@ def write_h5(
                     kwargs["dtype"] = STR_DTYPE
                 # Uncompressed arrays are contiguous, so a lazy reader can map them (storage.lazy_arrays);
                 # compressed ones are chunked for random segment reads.
-                if compression and len(shape) >= 1 and shape[0] > 0 and dtype.kind != "O" and all(shape[1:]):
+                array_compression = compression or spec_for(name).compression  # type: ignore[union-attr]
+                if array_compression and len(shape) >= 1 and shape[0] > 0 and dtype.kind != "O" and all(shape[1:]):
                     kwargs["chunks"] = (min(shape[0], _chunk_rows(name, shape, dtype)), *shape[1:])
-                    kwargs["compression"] = compression
+                    kwargs["compression"] = array_compression
                     kwargs["shuffle"] = True
                 if name in streamed:
                     ds = f.create_dataset(name, shape=shape, dtype=dtype, **kwargs)
@@ -685,7 +693,7 @@ def read_arrays(
             kind = read_attr(f, "kind")
             attrs = {k: read_attr(f, k) for k in f.attrs.keys()}
             selected = datasets if names is None else {n: datasets[n] for n in names if n in datasets}
-            missing = [s.name for s in specs_for_kind(kind) if s.required and "*" not in s.name and s.name not in datasets]
+            missing = [s.name for s in specs_for_kind(kind) if s.is_required(kind) and "*" not in s.name and s.name not in datasets]
             if names is None and missing:
                 raise DatasetFileError(f"{path} lacks required array {missing[0]}", "the file is damaged or incomplete")
             arrays: dict[str, np.ndarray] = {}

@@ -6,10 +6,12 @@ two in sync). Shapes use symbolic dimensions:
 
 * ``T`` steps, ``E`` episodes, ``P`` behaviour policies (rollouts and dataset files);
 * ``K`` segments, ``M`` pairs, ``L`` segment length (labels and dataset files);
+* ``F`` rendered frames, ``H``, ``W`` their height and width in pixels (frames arrays);
 * ``obs_dim``, ``act_dim``, ``goal_dim``, ``sim_dim`` from the stored spaces / arrays.
 
-File kinds: ``rollouts`` (``pplkit record``), ``labels`` (``pplkit label``) and ``dataset``
-(``pplkit export hdf5``: rollouts + labels in one self-contained file).
+File kinds: ``rollouts`` (``pplkit record``), ``labels`` (``pplkit label``), ``dataset``
+(``pplkit export hdf5``: rollouts + labels in one self-contained file) and ``images``
+(``pplkit render``: frames of a rollouts file's steps, referring to it by content checksum).
 """
 
 from __future__ import annotations
@@ -18,11 +20,13 @@ import dataclasses
 import fnmatch
 
 SCHEMA_VERSION = 1
-FILE_KINDS = ("rollouts", "labels", "dataset")
+FILE_KINDS = ("rollouts", "labels", "dataset", "images")
 
 STEP_KINDS = frozenset({"rollouts", "dataset"})
 LABEL_KINDS = frozenset({"labels", "dataset"})
-ALL_KINDS = frozenset(FILE_KINDS)
+# Rendered frames: an images file's whole content, optional in the files that carry them on.
+FRAME_KINDS = frozenset({"rollouts", "dataset", "images"})
+ALL_KINDS = frozenset({"rollouts", "labels", "dataset"})  # the kinds that copy policies/*
 
 # Rows per HDF5 chunk for per-step arrays: a 64-step segment read touches at most two chunks.
 STEP_CHUNK_ROWS = 256
@@ -40,6 +44,10 @@ class ArraySpec:
         doc: one-line meaning.
         kinds: file kinds that hold it.
         required: whether those kinds must hold it.
+        required_in: kinds that must hold it although ``required`` is false (frames: an
+            ``images`` file is nothing else, the other kinds carry them optionally).
+        chunk_rows: rows per HDF5 chunk; 0 = the writer's default for the array.
+        compression: the compression the array always gets, when the file has none.
     """
 
     name: str
@@ -49,6 +57,13 @@ class ArraySpec:
     doc: str
     kinds: frozenset[str]
     required: bool = True
+    required_in: frozenset[str] = frozenset()
+    chunk_rows: int = 0
+    compression: str | None = None
+
+    def is_required(self, kind: str) -> bool:
+        """Whether a file of ``kind`` must hold this array."""
+        return kind in self.kinds and (self.required or kind in self.required_in)
 
     def matches(self, name: str) -> bool:
         """True where ``name`` is this array (``*`` patterns match one path component)."""
@@ -56,8 +71,8 @@ class ArraySpec:
 
 
 def _a(name: str, dtype: str, shape: tuple[str, ...], units: str, doc: str, kinds: frozenset[str],
-       required: bool = True) -> ArraySpec:
-    return ArraySpec(name, dtype, shape, units, doc, kinds, required)
+       required: bool = True, **layout: object) -> ArraySpec:
+    return ArraySpec(name, dtype, shape, units, doc, kinds, required, **layout)  # type: ignore[arg-type]
 
 
 ARRAYS: tuple[ArraySpec, ...] = (
@@ -123,6 +138,15 @@ ARRAYS: tuple[ArraySpec, ...] = (
     _a("pairs/label", "float32", ("M",), "-", "1 = a preferred, 0 = b preferred, 0.5 = tie", LABEL_KINDS),
     _a("pairs/flip_probability", "float64", ("M",), "probability",
        "probability that the label flips under the scores' Monte-Carlo noise", LABEL_KINDS, required=False),
+    # ---- rendered frames (F rows, in step order): frame f shows the state steps/sim_state[step_index[f]]
+    # One frame per chunk, always compressed: a segment reads its L frames and nothing else.
+    _a("frames/image", "uint8", ("F", "H", "W", "3"), "RGB 0-255",
+       "rendered view of the step's state s_t (row step_index[f] of steps/*; render settings in the root "
+       "attribute render)", FRAME_KINDS, required=False, required_in=frozenset({"images"}), chunk_rows=1,
+       compression="gzip"),
+    _a("frames/step_index", "int64", ("F",), "row",
+       "row of steps/* the frame shows, strictly increasing", FRAME_KINDS, required=False,
+       required_in=frozenset({"images"})),
     # ---- per segment policy labels (optional; pplkit label --policy-labels)
     _a("policy_labels/policy", "int32", ("K",), "index",
        "behaviour policy that produced the segment (row of policies/*)", LABEL_KINDS, required=False),
@@ -138,6 +162,9 @@ ARRAYS: tuple[ArraySpec, ...] = (
 ROOT_ATTRS = ("schema_version", "kind", "pplkit_version", "created_utc", "command", "content_sha256")
 STEP_ROOT_ATTRS = ("env_description", "observation_space", "action_space", "has_success")
 LABEL_ROOT_ATTRS = ("provenance", "label_score", "segment_length")
+# Files with frames (an images file, or a rollouts/dataset file that carries them).
+FRAME_ROOT_ATTRS = ("render",)
+IMAGES_ROOT_ATTRS = ("rollouts", "n_frames")
 
 
 def spec_for(name: str) -> ArraySpec | None:
@@ -160,4 +187,6 @@ def required_root_attrs(kind: str) -> tuple[str, ...]:
         attrs += STEP_ROOT_ATTRS
     if kind in LABEL_KINDS:
         attrs += LABEL_ROOT_ATTRS
+    if kind == "images":
+        attrs += FRAME_ROOT_ATTRS + IMAGES_ROOT_ATTRS
     return tuple(attrs)

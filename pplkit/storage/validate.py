@@ -25,6 +25,7 @@ from pplkit.storage.h5 import (
     resolve_dims,
 )
 from pplkit.storage.schema import (
+    FILE_KINDS,
     LABEL_KINDS,
     STEP_KINDS,
     required_root_attrs,
@@ -89,14 +90,14 @@ def validate_file(path: Path | str) -> ValidationReport:
     try:
         with open_h5(path) as f:
             kind = read_attr(f, "kind")
-            if kind not in ("rollouts", "labels", "dataset"):
+            if kind not in FILE_KINDS:
                 problems.append(f"attribute kind: unknown file kind {kind!r}")
                 return ValidationReport(str(path), kind, problems, 0)
             attrs = {k: read_attr(f, k) for k in f.attrs.keys()}
             for key in required_root_attrs(kind):
                 if key not in attrs:
                     problems.append(f"attribute {key}: missing")
-            for key in ("env_description", "observation_space", "action_space", "provenance"):
+            for key in ("env_description", "observation_space", "action_space", "provenance", "render", "rollouts"):
                 if key in attrs:
                     try:
                         json.loads(attrs[key])
@@ -106,7 +107,7 @@ def validate_file(path: Path | str) -> ValidationReport:
                 group_attrs["policy_labels"] = {k: read_attr(f["policy_labels"], k) for k in f["policy_labels"].attrs.keys()}
             datasets = list_arrays(f)
             for spec in specs_for_kind(kind):
-                if spec.required and "*" not in spec.name and spec.name not in datasets:
+                if spec.is_required(kind) and "*" not in spec.name and spec.name not in datasets:
                     problems.append(f"array {spec.name}: missing")
             if kind in LABEL_KINDS and not any(n.startswith("scores/") for n in datasets):
                 problems.append("array scores/*: no score arrays")
@@ -166,11 +167,16 @@ def validate_file(path: Path | str) -> ValidationReport:
 
 def _semantic_problems(kind: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any],
                        group_attrs: dict[str, dict[str, Any]], path: Path) -> list[str]:
+    from pplkit.storage.images import Frames, check_frames
     from pplkit.storage.labels import Labels, check_labels
     from pplkit.storage.rollouts import Rollouts, check_rollouts
 
     problems: list[str] = []
     try:
+        frames = Frames.from_arrays(arrays, attrs, path)
+        if frames is not None:
+            n_steps = arrays["steps/observations"].shape[0] if "steps/observations" in arrays else None
+            problems.extend(check_frames(frames, n_steps))
         if kind in STEP_KINDS:
             rollouts = Rollouts.from_arrays(arrays, attrs, path)
             problems.extend(check_rollouts(rollouts))
