@@ -82,3 +82,18 @@ def test_validate_catches_a_changed_frame_and_a_file_without_frames_reads_as_non
     assert read_frames(tmp_path / "r.h5") is None
     with pytest.raises(DatasetFileError):
         read_images(tmp_path / "r.h5")
+
+
+def test_final_frames_round_trip_and_need_every_step(tmp_path):
+    fr = _frames(n_steps=10, every=1)
+    fr.rollouts["n_episodes"] = 2
+    fr.final_image = np.full((2, 8, 8, 3), 7, dtype=np.uint8)
+    write_images(tmp_path / "i.h5", fr)
+    got = read_images(tmp_path / "i.h5")
+    np.testing.assert_array_equal(np.asarray(got.final_image), fr.final_image)
+    assert validate_file(tmp_path / "i.h5").problems == []
+    sparse = _frames(n_steps=10, every=2)
+    sparse.final_image = fr.final_image
+    assert "frames/final_image: only where every step has a frame" in check_frames(sparse)
+    fr.final_image = np.zeros((3, 8, 8, 3), dtype=np.uint8)
+    assert "frames/final_image has 3 frames, the rollouts 2 episodes" in check_frames(fr)

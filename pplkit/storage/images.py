@@ -5,7 +5,9 @@ A frame is the view of one step's state s_t (the state ``steps/sim_state[t]`` re
 
 * ``frames/image (F, H, W, 3) uint8``, one frame per HDF5 chunk, always compressed, so a
   segment's read touches its ``L`` frames and nothing else;
-* ``frames/step_index (F,) int64``, strictly increasing rows of ``steps/*``.
+* ``frames/step_index (F,) int64``, strictly increasing rows of ``steps/*``;
+* optionally, where every step has a frame, ``frames/final_image (E, H, W, 3) uint8``: each
+  episode's final observation s_T, which no step row holds (Minari's T + 1 observations).
 
 Every step may have a frame (``pplkit render`` without a labels file, ``record --render``),
 or only the steps labelled segments cover. The root attribute ``render`` holds the settings
@@ -29,7 +31,7 @@ import numpy as np
 
 from pplkit.errors import DatasetFileError, PplkitError
 
-FRAME_KEYS = ("frames/image", "frames/step_index")
+FRAME_KEYS = ("frames/image", "frames/step_index", "frames/final_image")
 
 
 @dataclass
@@ -41,14 +43,17 @@ class Frames:
             (:class:`pplkit.storage.views.DiskArray`), or an array source while writing.
         step_index: ``(F,) int64`` row of ``steps/*`` each frame shows, strictly increasing.
         render: the render settings (JSON-able dict: size, camera, fast, backend, mujoco_version).
-        rollouts: ``{"path", "content_sha256", "n_steps"}`` of the rollouts file the steps are
-            rows of (an ``images`` file's reference; empty where the frames live in that file).
+        rollouts: ``{"path", "content_sha256", "n_steps", "n_episodes"}`` of the rollouts file
+            the steps are rows of (an ``images`` file's reference; empty where the frames live
+            in that file).
+        final_image: ``(E, H, W, 3) uint8`` view of each episode's final observation, or ``None``.
     """
 
     image: Any
     step_index: np.ndarray
     render: dict[str, Any]
     rollouts: dict[str, Any] = field(default_factory=dict)
+    final_image: Any = None
 
     @property
     def n_frames(self) -> int:
@@ -86,7 +91,10 @@ class Frames:
 
     def to_arrays(self) -> dict[str, Any]:
         """The ``frames/*`` arrays of the schema."""
-        return {"frames/image": self.image, "frames/step_index": np.asarray(self.step_index, dtype=np.int64)}
+        arrays = {"frames/image": self.image, "frames/step_index": np.asarray(self.step_index, dtype=np.int64)}
+        if self.final_image is not None:
+            arrays["frames/final_image"] = self.final_image
+        return arrays
 
     def root_attrs(self) -> dict[str, Any]:
         """Root attributes of a file holding these frames (``render``; an images file also ``rollouts``)."""
@@ -108,7 +116,8 @@ class Frames:
             rollouts = json.loads(attrs["rollouts"]) if "rollouts" in attrs else {}
         except (KeyError, TypeError, ValueError) as exc:
             raise DatasetFileError(f"{path} has frames but no valid render attribute", "the file is damaged or incomplete") from exc
-        return cls(arrays["frames/image"], np.asarray(arrays["frames/step_index"], dtype=np.int64), render, rollouts)
+        return cls(arrays["frames/image"], np.asarray(arrays["frames/step_index"], dtype=np.int64), render, rollouts,
+                   arrays.get("frames/final_image"))
 
 
 def check_frames(frames: Frames, n_steps: int | None = None) -> list[str]:
@@ -131,6 +140,15 @@ def check_frames(frames: Frames, n_steps: int | None = None) -> list[str]:
         n_steps = frames.rollouts.get("n_steps")
         if isinstance(n_steps, int) and idx.size and idx[-1] >= n_steps:
             problems.append(f"frames/step_index: rows outside 0..{n_steps - 1} of the rollouts file")
+    if frames.final_image is not None:
+        fshape = tuple(frames.final_image.shape)
+        if len(shape) == 4 and fshape[1:] != shape[1:]:
+            problems.append(f"frames/final_image: frames of shape {fshape[1:]}, frames/image {shape[1:]}")
+        if n_steps is not None and frames.n_frames != n_steps:
+            problems.append("frames/final_image: only where every step has a frame")
+        n_episodes = frames.rollouts.get("n_episodes") if frames.rollouts else None
+        if isinstance(n_episodes, int) and fshape[0] != n_episodes:
+            problems.append(f"frames/final_image has {fshape[0]} frames, the rollouts {n_episodes} episodes")
     for key in ("size", "camera"):
         if key not in frames.render:
             problems.append(f"attribute render: lacks {key!r}")
@@ -162,7 +180,7 @@ def read_frames(path: Path | str, *, lazy: bool = True, kinds: tuple[str, ...] =
     from pplkit.storage.h5 import read_arrays
     from pplkit.storage.rollouts import close_views
 
-    arrays, attrs = read_arrays(path, kinds=kinds, names=list(FRAME_KEYS), lazy=("frames/image",) if lazy else ())
+    arrays, attrs = read_arrays(path, kinds=kinds, names=list(FRAME_KEYS), lazy=("frames/image", "frames/final_image") if lazy else ())
     try:
         frames = Frames.from_arrays(arrays, attrs, path)
         if frames is None:

@@ -147,6 +147,9 @@ ARRAYS: tuple[ArraySpec, ...] = (
     _a("frames/step_index", "int64", ("F",), "row",
        "row of steps/* the frame shows, strictly increasing", FRAME_KINDS, required=False,
        required_in=frozenset({"images"})),
+    _a("frames/final_image", "uint8", ("E", "H", "W", "3"), "RGB 0-255",
+       "rendered view of each episode's final observation s_T (episodes/final_observation); only where "
+       "every step has a frame", FRAME_KINDS, required=False, chunk_rows=1, compression="gzip"),
     # ---- per segment policy labels (optional; pplkit label --policy-labels)
     _a("policy_labels/policy", "int32", ("K",), "index",
        "behaviour policy that produced the segment (row of policies/*)", LABEL_KINDS, required=False),
