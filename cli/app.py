@@ -16,6 +16,7 @@ from pplkit.cli import label as label_cmds
 from pplkit.cli import oracle as oracle_cmds
 from pplkit.cli import oracle_show as oracle_show_cmds
 from pplkit.cli import record as record_cmds
+from pplkit.cli import render as render_cmds
 from pplkit.cli.errors import PplkitGroup
 
 app = typer.Typer(
@@ -23,7 +24,7 @@ app = typer.Typer(
     name="pplkit",
     help=(
         "Offline preference datasets with regret labels and policy labels (CPL / PPL).\n\n"
-        "Pipeline: oracle train → record → label → export → pplkit.load.\n\n"
+        "Pipeline: oracle train → record → label → (render) → export → pplkit.load.\n\n"
         "Example: pplkit info rollouts.h5"
     ),
     no_args_is_help=True,
@@ -52,6 +53,7 @@ oracle_cmds.register(app)
 oracle_show_cmds.register(oracle_cmds.oracle_app)
 record_cmds.register(app)
 label_cmds.register(app)
+render_cmds.register(app)
 export_cmds.register(app)
 build_cmds.register(app)
 inspect_cmds.register(app)

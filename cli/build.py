@@ -74,7 +74,7 @@ def build(
         False, "--train", help="Allow training an oracle where a recipe has no zoo (otherwise the build stops and says "
                                "what it would train, and for how long)."),
 ) -> None:
-    """Run oracle → record → label → export from TOML recipes; re-runs skip what is up to date.
+    """Run oracle → record → label → (images) → export from TOML recipes; re-runs skip what is up to date.
 
     Without --ray everything runs in this process. With --ray the independent units run on
     Ray and this process writes every file: the same files as without it.
@@ -121,7 +121,11 @@ def build(
         def label_progress(done: int, total: int) -> None:
             bar.update(task, completed=done, total=total, info="states")
 
-        return record_progress if stage == "record" else label_progress
+        def images_progress(p: Any) -> None:
+            rate = f"{p.frames_this_run / p.elapsed_s:,.1f} frames/s" if p.elapsed_s > 0 and p.frames_this_run else "frames"
+            bar.update(task, completed=p.frames_done, total=p.frames_total, info=rate)
+
+        return {"record": record_progress, "images": images_progress}.get(stage, label_progress)
 
     executor = None
     if ray or ray_address:

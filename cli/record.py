@@ -59,12 +59,28 @@ def record(
     task: str | None = typer.Option(None, "--task", "--env", help="Environment, for --policies random without a zoo."),
     sim_state: bool = typer.Option(True, "--sim-state/--no-sim-state",
                                    help="Store each step's simulator state (MuJoCo envs), so steps can be restored and rendered."),
+    render: int | None = typer.Option(
+        None, "--render", help="Also render every step (and final observation) at this size in pixels, into frames/* of --out."),
+    camera: str | None = typer.Option(None, "--camera", help="Camera of --render (default corner; Meta-World: corner, topview, …)."),
 ) -> None:
     """Record rollouts of behaviour policies, every step tagged with policy id and exact log-prob.
 
     Example: pplkit record --zoo zoo/ --policies 0.2,0.5 --kind gaussian-noise --episodes 100 --out rollouts.h5
     (a scripted expert beside them: --policies 0.2,0.5,scripted --noise 0.3)
+
+    Example: pplkit record --policies scripted --env button-press-v3 --episodes 10 --render 64 --camera corner --out rollouts.h5
     """
+    frames = None
+    if camera is not None and render is None:
+        raise PplkitError("--camera applies to --render", "add --render 64, or drop --camera")
+    if render is not None:
+        # The OpenGL backend must be chosen before anything imports MuJoCo (it is read once, at import).
+        from pplkit.render.live import LiveFrames
+        from pplkit.render.rollouts import settings_for
+
+        if not sim_state:
+            raise PplkitError("--render needs the simulator states (--no-sim-state drops them)", "drop --no-sim-state")
+        frames = LiveFrames(settings_for(render, camera or "corner"))
     if kind not in POLICY_KINDS:
         raise PplkitError(f"unknown --kind {kind!r}", f"use one of {', '.join(POLICY_KINDS)}")
     keys = _parse_policies(policies)
@@ -130,7 +146,7 @@ def record(
         result = record_rollouts(
             desc, behaviours, episodes=episodes, steps=steps, seed=seed, max_episode_steps=max_episode_steps,
             num_envs=num_envs, out=out, resume=resume, compression=None if compression == "none" else compression,
-            progress=on_progress, sim_state=sim_state,
+            progress=on_progress, sim_state=sim_state, frames=frames,
         )
         if started:
             bar.update(task_id, completed=total)
@@ -147,6 +163,9 @@ def record(
                       "—" if s.mean_log_prob != s.mean_log_prob else f"{s.mean_log_prob:.3f}")
     console.print(table)
     resumed = f", {result.resumed_episodes} episodes resumed from the journal" if result.resumed_episodes else ""
+    if result.frames is not None:
+        console.print(f"{result.frames.n_frames} frames of {render}×{render} (+ {result.rollouts.n_episodes} final) from camera "
+                      f"{camera or 'corner'} in frames/* of {out} ({frames.settings.backend if frames else ''})", soft_wrap=True)
     console.print(f"{result.rollouts.n_episodes} episodes, {result.rollouts.n_steps} steps on {desc.env_id}; "
                   f"{result.recorded_steps} steps recorded now at {result.steps_per_s:,.0f} steps/s{resumed}; "
                   f"content sha256 {result.content_sha256[:16]}…")

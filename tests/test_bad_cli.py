@@ -104,6 +104,13 @@ CASES = [
     (["export", "hdf5", "{labels}", "{labels}"], "would overwrite the labels file"),
     (["export", "hdf5", "{labels}", "{rollouts}"], "would overwrite the rollouts file the labels were made from"),
     (["label", *LABEL, "--out", "{rollouts}"], "would overwrite the rollouts file"),
+    # render (no backend needed: each is refused before rendering; more in tests/test_render_rollouts.py)
+    (["render", "{rollouts}", "--out", "{out}/i.h5"], "has no simulator states (steps/sim_state)"),
+    (["render", "{labels}", "--out", "{out}/i.h5"], "is a labels file"),
+    (["render", "{rollouts}", "--out", "{rollouts}"], "would overwrite the rollouts file it renders"),
+    (["render", "{rollouts}", "--size", "0", "--out", "{out}/i.h5"], "image size 0"),
+    (["render", "{rollouts}", "--labels", "{out}/missing.h5", "--out", "{out}/i.h5"], "has no simulator states"),
+    (["render", "{out}/missing.h5", "--out", "{out}/i.h5"], "does not exist"),
     (["record", "--zoo", "{zoo}", "--policies", "0.2", "--episodes", "1000000000000", "--out", "{out}/r.h5"], "of memory"),
     (["oracle", "train", "--env", "Pendulum-v1", "--steps", "1000", "--buffer-size", "1000000000000", "--out", "{out}/run"],
      "replay buffer"),
@@ -133,7 +140,7 @@ def digest_tree(folder: Path) -> dict[str, str]:
 def test_the_table_covers_every_command():
     assert len(CASES) >= 30
     commands = {" ".join(argv[:2]) if argv[0] in ("oracle", "export") else argv[0] for argv, _ in CASES}
-    assert {"oracle train", "oracle eval", "oracle show", "record", "label", "plot", "export hdf5", "export minari",
+    assert {"oracle train", "oracle eval", "oracle show", "record", "label", "render", "plot", "export hdf5", "export minari",
             "export cpl", "export pt", "build", "info", "validate"} <= commands
 
 

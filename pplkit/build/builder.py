@@ -1,4 +1,4 @@
-"""``pplkit build``: run oracle → record → label → export from one recipe, incrementally.
+"""``pplkit build``: run oracle → record → label → (images) → export from one recipe, incrementally.
 
 Each stage's output is keyed by the stage's options and the checksums of its inputs (the
 zoo.json of the oracle, the ``content_sha256`` of the rollouts and labels files). The keys
@@ -17,6 +17,7 @@ Layout of ``OUT`` (default ``builds/<recipe name>``)::
     zoo/            the trained policy zoo (only when the recipe trains one)
     rollouts.h5     pplkit record
     labels.h5       pplkit label
+    images.h5       pplkit render (only with a recipe's [images]; handed to the exports)
     dataset.h5      pplkit export hdf5 (and dataset.cpl.npz, dataset.pt.npz, minari/ …)
     build.json      stage keys, outputs, seconds
 """
@@ -42,7 +43,7 @@ from pplkit.storage.atomic import atomic_output, output_lock, sweep_stale
 from pplkit.storage.checksums import file_sha256
 from pplkit.storage.h5 import open_h5, read_attr
 
-STAGES = ("oracle", "record", "label", "export")
+STAGES = ("oracle", "record", "label", "images", "export")
 BUILD_FILE = "build.json"
 
 
@@ -304,6 +305,44 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
     if only == "label":
         return result()
 
+    # ---- images (optional): rendered from the rollouts' simulator states, after labelling
+    images_path: Path | None = None
+    images_sum = ""
+    if recipe.images:
+        images_path = out / "images.h5"
+        im = dict(recipe.images)
+        segments = im.get("steps", "all") == "segments"
+
+        def render_images(resumable: bool) -> None:
+            import os
+
+            from pplkit.record.journal import journal_dir
+            from pplkit.render.rollouts import render_rollouts, settings_for
+
+            assert images_path is not None
+            journal = journal_dir(images_path)
+            resume = resumable and journal.exists()
+            if journal.exists() and not resume:
+                shutil.rmtree(journal)  # a journal of other options (or --force): start over
+            settings = settings_for(im.get("size", 64), im.get("camera", "corner"), im.get("quality", "fast"),
+                                    im.get("backend"))
+            say(f"images: {settings.size}×{settings.size} from {settings.camera}, "
+                f"{'the labelled segments' if segments else 'every step'} → {images_path}{' (resuming)' if resume else ''}")
+            render_rollouts(rollouts_path, images_path, settings, labels_path=labels_path if segments else None,
+                            processes=int(im.get("processes", min(2, os.cpu_count() or 1))), resume=resume,
+                            executor=executor if executor is not None and not executor.in_process else None,
+                            progress=progress("images") if progress else None,
+                            command=f"pplkit build {recipe.path} (images)")
+
+        image_key = {k: v for k, v in im.items() if k != "processes"}  # processes do not change the file
+        images_sum = stages.run("images", _key("images", image_key, {"rollouts.h5": rollouts_sum,
+                                                                    "labels.h5": labels_sum if segments else ""}),
+                                lambda: {"images.h5": content_checksum(images_path) or ""}, render_images)["images.h5"]
+        files["images"] = images_path
+        images_sum = _required(images_sum, "images file", images_path, "images")
+    if only == "images":
+        return result()
+
     # ---- export
     exp = dict(recipe.export)
     formats = list(exp.get("formats", ["hdf5"]))
@@ -322,18 +361,20 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
             if fmt == "hdf5":
                 export_hdf5(labels_path, targets[fmt], rollouts=rollouts_path, reference_episodes=exp.get("reference_episodes"),
                             compression=exp.get("compression"), command=f"pplkit build {recipe.path} (export)",
-                            oracle=zoo_dir, oracle_policy=oracle_key)
+                            oracle=zoo_dir, oracle_policy=oracle_key, **_images_argument(export_hdf5, images_path, say))
             elif fmt == "cpl":
-                export_cpl(labels_path, targets[fmt], rollouts=rollouts_path, layout=exp.get("cpl_layout", "pairs"))
+                export_cpl(labels_path, targets[fmt], rollouts=rollouts_path, layout=exp.get("cpl_layout", "pairs"),
+                           **_images_argument(export_cpl, images_path, say))
             elif fmt == "pt":
                 export_pt(labels_path, targets[fmt], rollouts=rollouts_path)
             elif fmt == "minari":
                 export_minari(labels_path, recipe.name, root=targets[fmt], rollouts=rollouts_path, force=True,
-                              oracle=zoo_dir, oracle_policy=oracle_key)
+                              oracle=zoo_dir, oracle_policy=oracle_key, **_images_argument(export_minari, images_path, say))
 
     # the reference scores come from the zoo's oracle (the only checkpoint export may open)
     stages.run("export", _key("export", {**exp, "oracle": oracle_key}, {"labels.h5": labels_sum, "rollouts.h5": rollouts_sum,
-                                                                      "zoo.json": zoo_sum}),
+                                                                      "zoo.json": zoo_sum,
+                                                                      **({"images.h5": images_sum} if images_sum else {})}),
                lambda: {fmt: _output_checksum(targets[fmt]) for fmt in formats}, export)
     for fmt in formats:
         files[fmt] = targets[fmt]
@@ -429,6 +470,23 @@ def install_run(files: dict[str, bytes], folder: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_output(path) as tmp:
             tmp.write_bytes(files[rel])
+
+
+def _images_argument(export_fn: Callable[..., Any], images: Path | None, say: Notify) -> dict[str, Any]:
+    """``{"images": path}`` for an exporter that carries images, else ``{}``.
+
+    HAND-OFF (issue 17): the exporters take ``images=PATH`` (an images file of the labels'
+    rollouts, ``pplkit export hdf5 --images``); until an exporter has that argument, the
+    build says so and exports without images.
+    """
+    import inspect
+
+    if images is None:
+        return {}
+    if "images" in inspect.signature(export_fn).parameters:
+        return {"images": images}
+    say(f"warning: {export_fn.__name__} does not carry images yet: {images} is not in its output")
+    return {}
 
 
 def _required(checksum: str | None, what: str, path: Path, stage: str) -> str:

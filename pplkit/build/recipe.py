@@ -20,6 +20,11 @@ A recipe has a ``[recipe]`` header and one section per stage::
     oracle = "oracle"
     scores = ["policy-regret", "advantage"]
 
+    [images]            # optional: render images after labelling (pplkit render), carried by the exports
+    size = 64
+    camera = "corner"
+    steps = "segments"  # all (every step and final observation) or segments (the labelled ones)
+
     [export]
     formats = ["hdf5"]  # hdf5, cpl, pt, minari
 
@@ -43,10 +48,12 @@ from pplkit.envs import describe_env
 from pplkit.errors import PplkitError
 from pplkit.storage.rollouts import POLICY_KINDS  # the one list of behaviour kinds (the file schema's)
 
-SECTIONS = ("recipe", "oracle", "record", "label", "export")
+SECTIONS = ("recipe", "oracle", "record", "label", "images", "export")
 RECIPE_KEYS = ("name", "description", "env", "seed")
 RECORD_KEYS = ("policies", "kind", "noise", "episodes", "steps", "max_episode_steps", "num_envs", "compression")
 EXPORT_KEYS = ("formats", "reference_episodes", "compression", "cpl_layout")
+IMAGES_KEYS = ("size", "camera", "steps", "quality", "backend", "processes")
+IMAGE_STEPS = ("all", "segments")
 EXPORT_FORMATS = ("hdf5", "cpl", "pt", "minari")
 
 
@@ -59,6 +66,8 @@ class Recipe:
         name, description, env, seed: the ``[recipe]`` header.
         oracle: ``{"zoo": Path}`` to use a trained zoo, or training options for ``TrainConfig``.
         record, label, export: the options of each stage (keys with ``_``).
+        images: the ``[images]`` options (``size``, ``camera``, ``steps``, ``quality``,
+            ``backend``, ``processes``); empty = no images.
     """
 
     path: Path
@@ -70,6 +79,7 @@ class Recipe:
     record: dict[str, Any]
     label: dict[str, Any]
     export: dict[str, Any]
+    images: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     @property
     def zoo_path(self) -> Path | None:
@@ -118,6 +128,7 @@ LABEL_TYPES = {"oracle": "str", "scores": "str|str-list", "label_score": "str", 
                "policy_label_noise": "float", "batch_size": "int", "compression": "str", "truncation_tail": "str",
                "tail_window": "int"}
 EXPORT_TYPES = {"formats": "str-list", "reference_episodes": "int", "compression": "str", "cpl_layout": "str"}
+IMAGES_TYPES = {"size": "int", "camera": "str", "steps": "str", "quality": "str", "backend": "str", "processes": "int"}
 RECIPE_TYPES = {"name": "str", "description": "str", "env": "str", "seed": "int"}
 _TYPE_WORDS = {"int": "an integer", "float": "a number", "str": "a string", "str-list": "a list of strings",
                "str|str-list": "a string or a list of strings", "weights": "a table of policy id = number"}
@@ -232,8 +243,12 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
     _check_keys(export, EXPORT_KEYS, f"[export] of {path}")
     check_types(export, EXPORT_TYPES, f"[export] of {path}")
 
+    images = _normalize(data.get("images", {}), f"[images] of {path}")
+    _check_keys(images, IMAGES_KEYS, f"[images] of {path}")
+    check_types(images, IMAGES_TYPES, f"[images] of {path}")
+
     recipe = Recipe(path=path, name=header["name"], description=str(header.get("description", "")), env=header["env"],
-                    seed=seed, oracle=oracle, record=record, label=label, export=export)
+                    seed=seed, oracle=oracle, record=record, label=label, export=export, images=images)
     check_recipe(recipe)
     return recipe
 
@@ -266,6 +281,34 @@ def check_recipe(recipe: Recipe) -> None:
     formats = recipe.export.get("formats", ["hdf5"])
     if not isinstance(formats, list) or not all(f in EXPORT_FORMATS for f in formats):
         raise PplkitError(f"[export] formats {formats!r} of {where}", f"use a list of {', '.join(EXPORT_FORMATS)}")
+    if recipe.images:
+        check_images(recipe)
+
+
+def check_images(recipe: Recipe) -> None:
+    """Check ``[images]``: the settings ``pplkit render`` would check, and a MuJoCo env (it needs states)."""
+    from pplkit.envs import is_metaworld_task
+    from pplkit.render.rollouts import settings_for
+
+    where = f"[images] of {recipe.path}"
+    im = recipe.images
+    steps = im.get("steps", "all")
+    if steps not in IMAGE_STEPS:
+        raise PplkitError(f"steps = {steps!r} in {where}", f"use one of {', '.join(IMAGE_STEPS)}")
+    if im.get("processes", 1) < 1:
+        raise PplkitError(f"processes = {im['processes']} in {where} must be at least 1", "e.g. processes = 2")
+    try:
+        settings_for(im.get("size", 64), im.get("camera", "corner"), im.get("quality", "fast"), im.get("backend"))
+    except PplkitError as exc:
+        raise PplkitError(f"{where}: {exc.what}", exc.hint) from exc
+    if not is_metaworld_task(recipe.env) and recipe.env.split("-")[0] not in MUJOCO_GYM_TASKS:
+        raise PplkitError(f"{where}: {recipe.env} is not a MuJoCo env, so it has no simulator states to render",
+                          "drop [images], or use a Meta-World or Gymnasium MuJoCo task")
+
+
+# Gymnasium's MuJoCo tasks (their ids without the version), which store simulator states.
+MUJOCO_GYM_TASKS = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "HumanoidStandup", "InvertedDoublePendulum",
+                    "InvertedPendulum", "Pusher", "Reacher", "Swimmer", "Walker2d")
 
 
 def _default_horizon(env: str) -> int | None:

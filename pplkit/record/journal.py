@@ -1,4 +1,4 @@
-"""Crash-safe journal of a recording in progress: ``.OUT.parts/`` next to the output file.
+"""Crash-safe journal of a recording (or rendering) in progress: ``.OUT.parts/`` next to the output file.
 
 A recording appends each completed episode to the journal as one small ``.npz`` file,
 written to a temporary name and renamed, so a kill (SIGKILL included) leaves every finished
@@ -12,6 +12,10 @@ A chunk that cannot be read (a power loss can leave a renamed but empty file) is
 and re-recorded; a process kill cannot produce one. Chunks without a manifest (left by a kill
 while a finished journal was being removed) are dropped too: nothing says which recording
 they belong to.
+
+``pplkit render`` journals its units the same way (:mod:`pplkit.render.rollouts`): one chunk
+per unit of episodes, keyed ``(0, unit index)``, compressed (frames compress several times);
+``activity`` and ``items`` only change the wording of the messages.
 """
 
 from __future__ import annotations
@@ -63,11 +67,13 @@ class Journal:
 
     @classmethod
     @contextlib.contextmanager
-    def open(cls, out: Path | str, manifest: dict[str, Any], *, resume: bool) -> Iterator[Journal]:
+    def open(cls, out: Path | str, manifest: dict[str, Any], *, resume: bool, activity: str = "recording",
+             items: str = "episodes") -> Iterator[Journal]:
         """Create (or, with ``resume``, reopen) the journal of ``out``, locked for this process.
 
         Raises :class:`PplkitError` when a journal exists without ``resume`` (it would be
-        lost), or when ``resume`` meets a journal of a recording with other arguments.
+        lost), or when ``resume`` meets a journal of a run with other arguments. ``activity``
+        (``recording``, ``rendering``) and ``items`` (what a chunk holds) word the messages.
         """
         folder = journal_dir(out)
         manifest = json.loads(json.dumps(manifest, sort_keys=True))  # canonical JSON types
@@ -80,7 +86,8 @@ class Journal:
             try:
                 stack.enter_context(output_lock(folder / MANIFEST))
             except PplkitError as exc:
-                raise PplkitError(f"another pplkit process is recording {out}", "wait for it to finish or choose another --out") from exc
+                raise PplkitError(f"another pplkit process is {activity} {out}",
+                                  "wait for it to finish or choose another --out") from exc
             path = folder / MANIFEST
             journal = cls(folder, manifest)
             if path.exists():
@@ -91,13 +98,14 @@ class Journal:
                 if old is not None and not resume:
                     n = len(journal.completed())
                     raise PplkitError(
-                        f"{folder} holds an interrupted recording of {out} ({n} episodes done)",
+                        f"{folder} holds an interrupted {activity} of {out} ({n} {items} done)",
                         "pass --resume to continue it, or delete that folder to start over",
                     )
                 if old is not None and old != manifest:
                     changed = _diff(old.get("args", {}), manifest.get("args", {})) or ["format"]
                     raise PplkitError(
-                        f"--resume: the journal {folder} was recorded with different arguments ({', '.join(changed)})",
+                        f"--resume: the journal {folder} was {'recorded' if activity == 'recording' else 'written'} "
+                        f"with different arguments ({', '.join(changed)})",
                         "rerun with the arguments of the interrupted run, or delete the journal to start over",
                     )
                 if old is None:
@@ -138,13 +146,13 @@ class Journal:
                 done[(int(m.group(1)), int(m.group(2)))] = entry
         return done
 
-    def append(self, policy: int, episode: int, arrays: dict[str, np.ndarray]) -> Path:
-        """Write one completed episode's arrays atomically (temp name, then rename)."""
+    def append(self, policy: int, episode: int, arrays: dict[str, np.ndarray], *, compressed: bool = False) -> Path:
+        """Write one completed episode's arrays atomically (temp name, then rename); ``compressed``: zip-deflated."""
         final = self.folder / _chunk_name(policy, episode)
         try:
             # No fsync: a chunk a power loss empties is dropped on load and re-recorded.
             with replace_via_temp(final, durable=False) as tmp, open(tmp, "wb") as handle:
-                np.savez(handle, **arrays)
+                (np.savez_compressed if compressed else np.savez)(handle, **arrays)
         except OSError as exc:
             raise PplkitError(
                 f"could not write episode {episode} of policy row {policy} to the journal {self.folder}: {exc.strerror or exc}",

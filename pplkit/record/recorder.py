@@ -26,6 +26,12 @@ Memory. With an output path nothing grows with the number of episodes beyond the
 per-episode table: the journal's chunks are streamed into the file in order, a few
 megabytes at a time (:class:`pplkit.storage.h5.RowBlocks`), and the result's rollouts are
 an on-disk view of the written file (``read_rollouts(out, lazy=True)``).
+
+Frames (``record --render``). With a :class:`FrameSource` each step's state s_t is rendered
+before the step (and each episode's final observation after its last step), in this
+process; the frames go into each episode's journal chunk (compressed) and are streamed into
+the rollouts file as ``frames/*`` with the steps. The renderer itself comes from
+:mod:`pplkit.render.live` (this package does not import the renderer: it is handed one).
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ import hashlib
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -57,7 +63,8 @@ from pplkit.record.policies import (
 from pplkit.record.sim_state import SimStateSpec, replay_reset, sim_state_spec
 from pplkit.record.sim_state import capture as capture_sim_state
 from pplkit.storage.atomic import check_output_path
-from pplkit.storage.h5 import RowBlocks
+from pplkit.storage.h5 import ArraySource, RowBlocks
+from pplkit.storage.images import Frames
 from pplkit.storage.rollouts import POLICY_KINDS, PolicyRecord, Rollouts, read_rollouts, write_rollouts
 from pplkit.threads import torch_threads
 
@@ -131,7 +138,7 @@ class RecordResult:
 
     ``loop_seconds`` is the time spent stepping (env + policy; ``loop_cpu_seconds`` the
     process CPU time of it); ``seconds`` everything, env construction and the file write included. ``steps_per_s`` = steps recorded by this
-    process / ``loop_seconds``.
+    process / ``loop_seconds``. ``frames``: the rendered frames (``frames=``; on disk, lazily, with ``out``).
     """
 
     rollouts: Rollouts
@@ -143,11 +150,30 @@ class RecordResult:
     loop_seconds: float
     seconds: float
     loop_cpu_seconds: float = float("nan")
+    frames: Frames | None = None
 
     @property
     def steps_per_s(self) -> float:
         """Steps recorded per second of stepping in this run."""
         return self.recorded_steps / self.loop_seconds if self.loop_seconds > 0 else float("nan")
+
+
+class FrameSource(Protocol):
+    """What ``record_rollouts`` renders frames with (:class:`pplkit.render.live.LiveFrames`).
+
+    Attributes:
+        size: frames are ``(size, size, 3) uint8``.
+        attrs: the ``render`` attribute of the file (settings, backend, MuJoCo version).
+    """
+
+    size: int
+    attrs: dict[str, Any]
+
+    def check(self, env: gym.Env) -> None:
+        """Raise :class:`~pplkit.errors.PplkitError` if ``env`` cannot be rendered (checked before any work)."""
+
+    def renderer(self, env: gym.Env) -> Callable[[], np.ndarray]:
+        """A function returning ``env``'s current state as one ``(size, size, 3) uint8`` frame."""
 
 
 # --------------------------------------------------------------------------- behaviours
@@ -271,10 +297,13 @@ def episode_streams(seed: int, policy_id: str, episode: int) -> tuple[int, torch
 class _Slot:
     """One env of the batch and the episode it is recording (growable per-step buffers)."""
 
-    def __init__(self, env: gym.Env, obs_dim: int, act_dim: int, capacity: int, sim: SimStateSpec | None = None) -> None:
+    def __init__(self, env: gym.Env, obs_dim: int, act_dim: int, capacity: int, sim: SimStateSpec | None = None,
+                 frames: FrameSource | None = None) -> None:
         self.env = env
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.sim_spec = sim
+        self.frame_size = frames.size if frames is not None else 0
+        self.render = frames.renderer(env) if frames is not None else None
         self.episode = -1
         self._alloc(capacity)
 
@@ -289,10 +318,12 @@ class _Slot:
         self.mean = np.empty((capacity, self.act_dim), np.float32)
         self.log_std = np.empty((capacity, self.act_dim), np.float32)
         self.sim = np.empty((capacity, self.sim_spec.size if self.sim_spec else 0), np.float64)
+        s = self.frame_size
+        self.frames = np.empty((capacity if s else 0, s, s, 3), np.uint8)
 
     def _grow(self) -> None:
         old = {k: getattr(self, k) for k in ("obs", "actions", "rewards", "term", "trunc", "success", "log_prob", "mean",
-                                             "log_std", "sim")}
+                                             "log_std", "sim", "frames")}
         self._alloc(2 * len(self.rewards))
         for k, v in old.items():
             getattr(self, k)[: len(v)] = v
@@ -334,6 +365,8 @@ class _Slot:
         self.log_std[t] = log_std
         if self.sim_spec is not None:  # the state s_t was observed in, before the step changes it
             capture_sim_state(self.env, self.sim_spec, self.sim[t])
+        if self.render is not None:  # the view of s_t, the state this step's action was chosen in
+            self.frames[t] = self.render()
         nxt, reward, terminated, truncated, info = self.env.step(action)
         self.rewards[t] = reward
         self.term[t] = terminated
@@ -367,12 +400,18 @@ class _Slot:
         }
         if self.sim_spec is not None:
             out["sim_state"] = self.sim[:T].copy()
+        if self.render is not None:
+            out["frames"] = self.frames[:T].copy()
+            out["final_frame"] = self.render()  # s_T: the env is still in the state its last step left
         self.episode = -1
         return out
 
 
-def _chunk_spec(obs_dim: int, act_dim: int, sim_dim: int = 0) -> dict[str, tuple[tuple[int, ...] | None, str]]:
+def _chunk_spec(obs_dim: int, act_dim: int, sim_dim: int = 0,
+                frame_size: int = 0) -> dict[str, tuple[tuple[int, ...] | None, str]]:
+    s = frame_size
     return {**({"sim_state": ((-1, sim_dim), "float64")} if sim_dim else {}),
+        **({"frames": ((-1, s, s, 3), "uint8"), "final_frame": ((s, s, 3), "uint8")} if s else {}),
         "observations": ((-1, obs_dim), "float32"), "actions": ((-1, act_dim), "float32"),
         "rewards": ((-1,), "float32"), "terminations": ((-1,), "bool"), "truncations": ((-1,), "bool"),
         "success": ((-1,), "bool"), "log_prob": ((-1,), "float32"), "dist_mean": ((-1, act_dim), "float32"),
@@ -414,14 +453,14 @@ EPISODE_ROW_BYTES = 1024  # one episode's row of the in-memory episode table (Py
 
 
 def _check_sizes(desc: EnvDescription, behaviours: Sequence[Behaviour], episodes: int | None, steps: int | None,
-                 obs_dim: int, act_dim: int, out: Path | None, num_envs: int = 1) -> None:
+                 obs_dim: int, act_dim: int, out: Path | None, num_envs: int = 1, frame_size: int = 0) -> None:
     """Refuse a recording whose arrays (every episode at its time limit) cannot fit in memory or on disk."""
     from pplkit.sizes import check_disk, check_memory
 
     horizon = desc.max_episode_steps or (METAWORLD_MAX_STEPS if desc.source == "metaworld" else 1000)
     per_policy = episodes * horizon if episodes is not None else int(steps or 0) + horizon
     # obs and next obs (float32), action (float32), log-prob (float64), reward, flags, episode index
-    row = 4 * 2 * obs_dim + 4 * act_dim + 8 + 4 + 4 + 8
+    row = 4 * 2 * obs_dim + 4 * act_dim + 8 + 4 + 4 + 8 + 3 * frame_size * frame_size
     needed = float(len(behaviours)) * per_policy * row
     what = f"recording {len(behaviours)} × {episodes if episodes is not None else steps} {'episodes' if episodes is not None else 'steps'}"
     hint = "record fewer episodes (or steps) per call, or set --max-episode-steps"
@@ -455,7 +494,8 @@ def _check_spaces(env: gym.Env, desc: EnvDescription, behaviours: Sequence[Behav
 
 
 def _manifest(desc: EnvDescription, behaviours: Sequence[Behaviour], episodes: int | None, steps: int | None,
-              seed: int, num_envs: int, sim: SimStateSpec | None = None) -> dict[str, Any]:
+              seed: int, num_envs: int, sim: SimStateSpec | None = None,
+              frames: FrameSource | None = None) -> dict[str, Any]:
     # Identity of each policy: id, kind, checkpoint hash, noise (not the path: a moved zoo
     # may resume; not the zoo's success measurement: it does not change the arrays).
     policies = [{"id": b.record.id, "kind": b.record.kind, "checkpoint_sha256": b.record.checkpoint_sha256,
@@ -468,6 +508,7 @@ def _manifest(desc: EnvDescription, behaviours: Sequence[Behaviour], episodes: i
             "episodes": episodes, "steps": steps, "seed": seed, "num_envs": num_envs, "seeding": SEEDING,
             "noise_block": NOISE_BLOCK,
             "sim_state": sim.to_attrs() if sim else None,  # a resume must store the same states
+            **({"render": frames.attrs} if frames is not None else {}),  # ... and the same frames
         },
     }
 
@@ -490,9 +531,11 @@ def _selected(done_lengths: dict[int, int], episodes: int | None, steps: int | N
 class _Store:
     """Where finished episodes go: the journal (with an output file) or memory."""
 
-    def __init__(self, journal: Journal | None, spec: dict[str, tuple[tuple[int, ...] | None, str]]) -> None:
+    def __init__(self, journal: Journal | None, spec: dict[str, tuple[tuple[int, ...] | None, str]],
+                 compressed: bool = False) -> None:
         self.journal = journal
         self.spec = spec
+        self.compressed = compressed  # chunks with frames: they compress several times
         self.memory: dict[tuple[int, int], dict[str, np.ndarray]] = {}
 
     def done(self, n_policies: int) -> tuple[list[dict[int, int]], list[dict[int, bool]], dict[tuple[int, int], dict[str, np.ndarray]]]:
@@ -513,9 +556,20 @@ class _Store:
     def put(self, p: int, k: int, arrays: dict[str, np.ndarray]) -> None:
         """Keep episode ``k`` of policy row ``p``."""
         if self.journal is not None:
-            self.journal.append(p, k, arrays)
+            self.journal.append(p, k, arrays, compressed=self.compressed)
         else:
             self.memory[(p, k)] = arrays
+
+    def get_one(self, p: int, k: int, key: str) -> np.ndarray:
+        """Array ``key`` of episode ``k`` of policy row ``p`` (only that one read from its chunk)."""
+        if self.journal is None:
+            return self.memory[(p, k)][key]
+        try:
+            with np.load(self.journal.folder / f"p{p:03d}-e{k:07d}.npz", allow_pickle=False) as data:
+                return data[key]
+        except (OSError, ValueError, KeyError) as exc:
+            raise PplkitError(f"journal chunk of policy {p} episode {k} vanished from {self.journal.folder}",
+                              "another process touched the journal; rerun with --resume") from exc
 
     def get(self, p: int, k: int) -> dict[str, np.ndarray]:
         """The arrays of episode ``k`` of policy row ``p``."""
@@ -538,9 +592,10 @@ class _Recorder:
     def __init__(self, desc: EnvDescription, behaviours: list[Behaviour], first_env: gym.Env, store: _Store, *,
                  episodes: int | None, steps: int | None, seed: int, num_envs: int,
                  progress: Callable[[RecordProgress], None] | None, first: int = 0,
-                 sim: SimStateSpec | None = None) -> None:
+                 sim: SimStateSpec | None = None, frames: FrameSource | None = None) -> None:
         self.desc, self.behaviours, self.store = desc, behaviours, store
         self.sim = sim
+        self.frames = frames
         self.episodes, self.steps, self.seed, self.num_envs = episodes, steps, seed, num_envs
         self.first = first
         self.progress = progress
@@ -652,7 +707,8 @@ class _Recorder:
         if self.slots[j] is None:
             if self.envs[j] is None:
                 self.envs[j] = make_env(self.desc)
-            self.slots[j] = _Slot(self.envs[j], self.obs_dim, self.act_dim, self.desc.max_episode_steps or 1000, self.sim)
+            self.slots[j] = _Slot(self.envs[j], self.obs_dim, self.act_dim, self.desc.max_episode_steps or 1000, self.sim,
+                                  self.frames)
         return self.slots[j]
 
     def _run_policy(self, p: int) -> None:
@@ -755,6 +811,7 @@ def record_rollouts(
     command: str | None = None,
     executor: Executor | None = None,
     sim_state: bool = True,
+    frames: FrameSource | None = None,
 ) -> RecordResult:
     """Record ``episodes`` episodes (or ≥ ``steps`` steps of whole episodes) per behaviour policy.
 
@@ -772,6 +829,10 @@ def record_rollouts(
             journal here as they arrive; the output is the same file, bit for bit.
         sim_state: store each step's simulator state (``steps/sim_state``, MuJoCo envs only;
             :mod:`pplkit.record.sim_state`) so that any step can be restored and rendered.
+        frames: render every step's state and each episode's final observation while
+            recording (``record --render``; :class:`pplkit.render.live.LiveFrames`), stored as
+            ``frames/*`` in the file (``RecordResult.frames`` without ``out``). In this
+            process only: not with ``executor``.
     """
     t_start = time.perf_counter()
     behaviours = [behaviours] if isinstance(behaviours, Behaviour) else list(behaviours)
@@ -786,34 +847,48 @@ def record_rollouts(
         raise PplkitError(f"max_episode_steps {desc.max_episode_steps} exceeds Meta-World's {METAWORLD_MAX_STEPS}",
                           f"pass --max-episode-steps ≤ {METAWORLD_MAX_STEPS}")
     out_path = None if out is None else check_output_path(Path(out))
+    if frames is not None and executor is not None:
+        raise PplkitError("rendering while recording runs in this process, not as units of an executor",
+                          "record without rendering and render the file afterwards (pplkit render, or a recipe's [images])")
 
     first_env = make_env(desc)  # also checks for a Box action space and a flat Box observation space
     _check_spaces(first_env, desc, behaviours)
+    if frames is not None:
+        frames.check(first_env)
     obs_dim = int(first_env.observation_space.shape[0])
-    _check_sizes(desc, behaviours, episodes, steps, obs_dim, int(first_env.action_space.shape[0]), out_path, num_envs)
+    frame_size = frames.size if frames is not None else 0
+    _check_sizes(desc, behaviours, episodes, steps, obs_dim, int(first_env.action_space.shape[0]), out_path, num_envs,
+                 frame_size)
     sim = sim_state_spec(first_env) if sim_state else None
-    spec = _chunk_spec(obs_dim, int(first_env.action_space.shape[0]), sim.size if sim else 0)
-    manifest = _manifest(desc, behaviours, episodes, steps, seed, num_envs, sim)
+    spec = _chunk_spec(obs_dim, int(first_env.action_space.shape[0]), sim.size if sim else 0, frame_size)
+    manifest = _manifest(desc, behaviours, episodes, steps, seed, num_envs, sim, frames)
 
     with contextlib.ExitStack() as stack:
         journal = stack.enter_context(Journal.open(out_path, manifest, resume=resume)) if out_path is not None else None
-        store = _Store(journal, spec)
+        store = _Store(journal, spec, compressed=frames is not None)
         recorder = _Recorder(desc, behaviours, first_env, store, episodes=episodes, steps=steps, seed=seed,
-                             num_envs=num_envs, progress=progress, sim=sim)
+                             num_envs=num_envs, progress=progress, sim=sim, frames=frames)
         if executor is None:
             recorder.run()
         else:
             recorder.run_units(executor)
         content = None
+        recorded_frames = None
         if out_path is None:
-            rollouts = _assemble(recorder.order(), store.get, behaviours, desc, first_env, obs_dim, sim=sim)
+            rollouts, image = _assemble(recorder.order(), store.get, behaviours, desc, first_env, obs_dim, sim=sim,
+                                        frame_size=frame_size)
+            if frames is not None:
+                recorded_frames = _frames_of(recorder.order(), store, rollouts, image, frames, streamed=False)
             stats = _stats(rollouts, behaviours)
         else:
-            streamed = _assemble(recorder.order(), store.get, behaviours, desc, first_env, obs_dim,
-                                 table=recorder.episode_table, sim=sim)
+            streamed, image = _assemble(recorder.order(), store.get, behaviours, desc, first_env, obs_dim,
+                                        table=recorder.episode_table, sim=sim, frame_size=frame_size)
+            if frames is not None:
+                recorded_frames = _frames_of(recorder.order(), store, streamed, image, frames, streamed=True)
             try:
                 content = write_rollouts(out_path, streamed, compression=compression, command=command,
-                                         extra_attrs={"record_config": manifest["args"], "log_prob_units": LOG_PROB_UNITS})
+                                         extra_attrs={"record_config": manifest["args"], "log_prob_units": LOG_PROB_UNITS},
+                                         frames=recorded_frames)
             except PplkitError as exc:  # full disk: the journal holds every episode, --resume only writes the file
                 raise PplkitError(exc.what, f"{exc.hint or 'free disk space'}; the recorded episodes are kept in "
                                   f"{journal.folder}: rerun the same command with --resume to write the file") from exc
@@ -821,10 +896,14 @@ def record_rollouts(
             rollouts = read_rollouts(out_path, lazy=True)
             stats = _stats(rollouts, behaviours)
             rollouts.close()  # reopened on the first read
+            if frames is not None:
+                from pplkit.storage.images import read_frames
+
+                recorded_frames = read_frames(out_path, lazy=True, kinds=("rollouts",))
 
     return RecordResult(rollouts, out_path, content, stats, recorder.resumed,
                         recorder.recorded_steps, recorder.loop_seconds, time.perf_counter() - t_start,
-                        recorder.loop_cpu_seconds)
+                        recorder.loop_cpu_seconds, recorded_frames)
 
 
 def record_chunk(desc: EnvDescription, behaviour: Behaviour, first: int, stop: int | None, steps: int | None,
@@ -854,8 +933,11 @@ STEP_KEYS = ("observations", "actions", "rewards", "terminations", "truncations"
 def _assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, np.ndarray]], behaviours: Sequence[Behaviour],
               desc: EnvDescription, env: gym.Env, obs_dim: int,
               table: dict[tuple[int, int], dict[str, np.ndarray]] | None = None,
-              sim: SimStateSpec | None = None) -> Rollouts:
+              sim: SimStateSpec | None = None, frame_size: int = 0) -> tuple[Rollouts, Any]:
     """Concatenate episodes (policy-major, then episode index) into flat columnar arrays.
+
+    Returns the rollouts and, with ``frame_size``, the ``(T, size, size, 3) uint8`` frames of
+    the steps (an array, or a column of the same :class:`RowBlocks` as the steps), else ``None``.
 
     With ``table`` (the episodes' :data:`EPISODE_KEYS`, by (policy row, episode)), the
     per-step arrays are not concatenated: they are :class:`~pplkit.storage.h5.RowBlocks`
@@ -875,33 +957,41 @@ def _assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, 
     if sim is not None:
         step_keys = (*STEP_KEYS, "sim_state")
         widths["sim_state"], dtypes["sim_state"] = sim.size, np.float64
+    frame_shape = (frame_size, frame_size, 3)
 
     def cat(key: str, dtype: Any, width: int | None = None) -> np.ndarray:
         if not parts:
             return np.zeros((0,) if width is None else (0, width), dtype)
         return np.concatenate([a[key] for a in parts]).astype(dtype, copy=False)
 
+    image: Any = None
     if table is None:
         steps: dict[str, Any] = {key: cat(key, dtypes.get(key, np.float32), widths.get(key)) for key in step_keys}
+        if frame_size:
+            image = np.concatenate([a["frames"] for a in parts]) if parts else np.zeros((0, *frame_shape), np.uint8)
         steps["episode"] = np.repeat(np.arange(E, dtype=np.int32), lengths)
         steps["timestep"] = (np.arange(T, dtype=np.int64) - np.repeat(offsets, lengths)).astype(np.int32)
         steps["policy"] = np.repeat(policy_of_episode, lengths)
     else:
         columns = {key: ((T, widths[key]) if key in widths else (T,), dtypes.get(key, np.float32)) for key in step_keys}
         columns.update({"episode": ((T,), np.int32), "timestep": ((T,), np.int32), "policy": ((T,), np.int32)})
+        read_keys = (*step_keys, "frames") if frame_size else step_keys
+        if frame_size:  # written in the same pass as the steps: one read of each chunk
+            columns["frames"] = ((T, *frame_shape), np.uint8)
 
         def blocks() -> Any:
             for e, (p, k) in enumerate(order):
                 a = get(p, k)
                 n = int(lengths[e])
-                block = {key: np.asarray(a[key]).astype(columns[key][1], copy=False) for key in step_keys}
+                block = {key: np.asarray(a[key]).astype(columns[key][1], copy=False) for key in read_keys}
                 block["episode"] = np.full(n, e, dtype=np.int32)
                 block["timestep"] = np.arange(n, dtype=np.int32)
                 block["policy"] = np.full(n, p, dtype=np.int32)
                 yield block
 
         source = RowBlocks(columns, blocks)
-        steps = {key: source.column(key) for key in columns}
+        steps = {key: source.column(key) for key in columns if key != "frames"}
+        image = source.column("frames") if frame_size else None
 
     goals = [a["goal"] for a in parts]
     goal = np.stack(goals).astype(np.float32) if goals and goals[0].size else None
@@ -919,7 +1009,19 @@ def _assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, 
         env=desc, observation_space=env.observation_space, action_space=env.action_space,
         has_success=has_success_signal(desc),
         sim_state_spec=sim.to_attrs() if sim is not None else None,
-    )
+    ), image
+
+
+def _frames_of(order: list[tuple[int, int]], store: _Store, rollouts: Rollouts, image: Any, source: FrameSource,
+               streamed: bool) -> Frames:
+    """The recorded frames: every step's (``image`` from :func:`_assemble`) and each episode's final view."""
+    shape = (len(order), source.size, source.size, 3)
+    if streamed:  # one small read per chunk: only its final frame
+        final: Any = ArraySource(shape, np.uint8, lambda: (store.get_one(p, k, "final_frame")[None] for p, k in order))
+    else:
+        final = np.stack([store.get_one(p, k, "final_frame") for p, k in order]) if order else np.zeros(shape, np.uint8)
+    return Frames(image=image, step_index=np.arange(rollouts.n_steps, dtype=np.int64), render=dict(source.attrs),
+                  final_image=final)
 
 
 def _stats(r: Rollouts, behaviours: Sequence[Behaviour]) -> list[PolicyStats]:

@@ -22,6 +22,7 @@ import pandas as pd
 from pplkit.envs import EnvDescription
 from pplkit.errors import DatasetFileError, PplkitError
 from pplkit.storage.h5 import is_source, read_arrays, write_h5
+from pplkit.storage.images import Frames, check_frames
 from pplkit.storage.spaces import space_from_json, space_to_json
 from pplkit.storage.views import DiskArray
 
@@ -324,20 +325,31 @@ def _min_max(values: Any) -> tuple[int | None, int | None]:
 
 def write_rollouts(
     path: Path | str, rollouts: Rollouts, *, compression: str | None = None, command: str | None = None,
-    extra_attrs: dict[str, Any] | None = None,
+    extra_attrs: dict[str, Any] | None = None, frames: Frames | None = None,
 ) -> str:
     """Check and write a rollouts file atomically; return its content checksum.
 
     Per-step arrays may be on-disk views or array sources (:func:`pplkit.storage.h5.is_source`):
     they are written block by block (per-step columns given as sources are not re-read by
-    the checks: their writer builds them from the episode table).
+    the checks: their writer builds them from the episode table). ``frames``: rendered
+    frames of the steps (``record --render``), stored as ``frames/*`` with the ``render``
+    attribute; their ``image`` may be an array source too.
     """
     problems = check_rollouts(rollouts)
+    if frames is not None:
+        problems += check_frames(frames, rollouts.n_steps)
+        if frames.final_image is not None and len(frames.final_image) != rollouts.n_episodes:
+            problems.append(f"frames/final_image has {len(frames.final_image)} frames, "
+                            f"the rollouts {rollouts.n_episodes} episodes")
     if problems:
         raise ValueError("inconsistent rollouts: " + "; ".join(problems))
     attrs = rollouts.root_attrs()
     attrs.update(extra_attrs or {})
-    return write_h5(path, "rollouts", rollouts.to_arrays(), attrs, compression=compression, command=command)
+    arrays = rollouts.to_arrays()
+    if frames is not None:
+        arrays.update(frames.to_arrays())
+        attrs.update(frames.root_attrs())
+    return write_h5(path, "rollouts", arrays, attrs, compression=compression, command=command)
 
 
 def read_rollouts(path: Path | str, *, lazy: bool = False) -> Rollouts:
