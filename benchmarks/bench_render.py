@@ -15,8 +15,10 @@ Bars (benchmarks/README.md): pplkit with 1 process ≥ 0.8 × bare; with 2 proce
 frame on disk against the 12,288 raw bytes of a 64×64 RGB frame, and whether pplkit's frames
 equal the bare loop's bit for bit.
 
-Run: ``python -m benchmarks.bench_render [--episodes 8] [--steps 500] [--size 64] [--quick]`` (about 3 minutes on
-2 cores with OSMesa; ``--quick``: 4 episodes of 100 steps)
+Run: ``python -m benchmarks.bench_render [--episodes 6] [--steps 500] [--rounds 2] [--quick]`` (about 5 minutes
+on 2 cores in software; ``--quick``: 4 episodes of 100 steps). The rounds alternate bare, 1 and 2 processes
+and the best of each is kept; frames per CPU second (driver and workers together) are printed beside
+frames/s, since a shared machine's load moves the wall clock but not the CPU a frame costs.
 """
 
 from __future__ import annotations
@@ -32,8 +34,8 @@ import numpy as np
 BAR = 0.8
 
 
-def bare_loop(rollouts: str, size: int, camera: str) -> tuple[float, int, str]:
-    """In a process whose backend is set: (frames/s of restore + render, frames, sha256 of the frames)."""
+def bare_loop(rollouts: str, size: int, camera: str) -> tuple[float, float, int, str]:
+    """In a process whose backend is set: (frames/s and frames per CPU second of restore + render, frames, sha256)."""
     import mujoco
 
     from pplkit.envs import make_env
@@ -51,7 +53,7 @@ def bare_loop(rollouts: str, size: int, camera: str) -> tuple[float, int, str]:
     states, obs, actions = np.asarray(r.sim_state), np.asarray(r.observations), np.asarray(r.actions)
     digest = hashlib.sha256()
     frames = 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for e in range(r.n_episodes):
         lo, n = int(r.episode_offset[e]), int(r.episode_length[e])
         for t in range(n):
@@ -64,8 +66,8 @@ def bare_loop(rollouts: str, size: int, camera: str) -> tuple[float, int, str]:
         renderer.update_scene(env.unwrapped.data, camera=camera)
         digest.update(renderer.render().tobytes())
         frames += 1
-    seconds = time.perf_counter() - t0
-    return frames / seconds, frames, digest.hexdigest()
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return frames / seconds, frames / cpu, frames, digest.hexdigest()
 
 
 def frames_digest(path: Path) -> str:
@@ -84,12 +86,21 @@ def frames_digest(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _cpu() -> float:
+    """CPU seconds of this process and of its children that have ended (the render workers, once joined)."""
+    import resource
+
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--steps", type=int, default=500, help="steps per episode (time limit; Meta-World's own is 500)")
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--camera", default="corner")
+    parser.add_argument("--rounds", type=int, default=2, help="alternating rounds of bare, 1 and 2 processes; best kept")
     parser.add_argument("--quick", action="store_true", help="4 episodes of 100 steps")
     args = parser.parse_args()
     if args.quick:
@@ -103,45 +114,61 @@ def main() -> None:
     from pplkit.render.units import worker_pool
 
     backend = choose_backend()
+    bare: list[tuple[float, float]] = []  # (frames/s wall, frames per CPU second)
+    runs: dict[int, list[tuple[float, float, object, str]]] = {1: [], 2: []}
+    digests = set()
     with tempfile.TemporaryDirectory(prefix="pplkit-bench-render-") as tmp:
         folder = Path(tmp)
         desc = describe_env("button-press-v3", max_episode_steps=args.steps)
         rollouts = folder / "rollouts.h5"
-        record_rollouts(desc, scripted_behaviour(desc, sigma=0.3), episodes=args.episodes, seed=0, num_envs=2, out=rollouts)
-        with worker_pool(1, backend) as pool:
-            bare_rate, n, bare_digest = pool.submit(bare_loop, str(rollouts), args.size, args.camera).result()
+        record_rollouts(desc, scripted_behaviour(desc, sigma=0.3), episodes=args.episodes, seed=0, num_envs=2,
+                        out=rollouts)
         settings = RenderSettings(size=args.size, camera=args.camera, fast=True, backend=backend)
-        runs = {}
-        for processes in (1, 2):
-            out = folder / f"images-{processes}.h5"
-            res = render_rollouts(rollouts, out, settings, processes=processes)
-            runs[processes] = (res, frames_digest(out))
+        for _ in range(args.rounds):  # alternating, so that a busier minute of a shared machine hits all three
+            with worker_pool(1, backend) as pool:
+                rate, cpu_rate, n, digest = pool.submit(bare_loop, str(rollouts), args.size, args.camera).result()
+            bare.append((rate, cpu_rate))
+            digests.add(digest)
+            for processes in (1, 2):
+                out = folder / f"images-{processes}.h5"
+                cpu0 = _cpu()
+                res = render_rollouts(rollouts, out, settings, processes=processes)
+                cpu = _cpu() - cpu0
+                runs[processes].append((res.frames_per_s, res.rendered_frames / cpu, res, frames_digest(out)))
 
-    one, two = runs[1][0], runs[2][0]
-    rate1, rate2 = one.frames_per_s, two.frames_per_s
+    best_bare = max(bare)
+    one, two = (max(runs[p], key=lambda run: run[0]) for p in (1, 2))
     raw = 3 * args.size * args.size
+    res1, res2 = one[2], two[2]
     print(f"button-press-v3, {args.episodes} episodes × {args.steps} steps: {n} frames of {args.size}×{args.size} "
-          f"(final observations included) from camera {args.camera}, backend {backend}, fast quality")
+          f"(final observations included) from camera {args.camera}, backend {backend}, fast quality; "
+          f"best of {args.rounds} alternating rounds")
     print()
-    print(f"{'what':<44}{'frames/s':>10}{'vs bare':>10}{'bar':>8}  ok")
+    print(f"{'what':<46}{'frames/s':>9}{'vs bare':>9}{'bar':>6}  ok{'frames/CPU-s':>14}{'vs bare':>9}")
     rows = [
-        ("bare mujoco.Renderer loop (restore + render)", bare_rate, 1.0, None),
-        ("pplkit render, 1 process (end to end)", rate1, rate1 / bare_rate, BAR),
-        ("pplkit render, 2 processes (end to end)", rate2, rate2 / (2 * bare_rate), BAR),
+        ("bare mujoco.Renderer loop (restore + render)", best_bare[0], 1.0, best_bare[1], 1.0, None),
+        ("pplkit render, 1 process (end to end)", one[0], one[0] / best_bare[0], one[1], one[1] / best_bare[1], BAR),
+        ("pplkit render, 2 processes (end to end), /proc.", two[0], two[0] / (2 * best_bare[0]), two[1],
+         two[1] / best_bare[1], BAR),
     ]
-    for what, rate, ratio, bar in rows:
+    for what, rate, ratio, cpu_rate, cpu_ratio, bar in rows:
         ok = "" if bar is None else ("yes" if ratio >= bar else "NO")
-        ratio_text = f"{ratio:.2f}x" if bar is None or "2 processes" not in what else f"{ratio:.2f}x/p"
-        print(f"{what:<44}{rate:>10.1f}{ratio_text:>10}{'' if bar is None else f'{bar:.2f}':>8}  {ok}")
+        print(f"{what:<46}{rate:>9.1f}{ratio:>8.2f}x{'' if bar is None else f'{bar:.2f}':>6}  {ok:<3}"
+              f"{cpu_rate:>13.1f}{cpu_ratio:>8.2f}x")
     print()
-    print(f"scaling: 2 processes / 1 process = {rate2 / rate1:.2f}x")
-    print(f"rendering phase only (workers started to last unit back): 1 process {one.rendered_frames / one.render_seconds:.1f}"
-          f" frames/s, 2 processes {two.rendered_frames / two.render_seconds:.1f} frames/s")
-    print(f"bytes per frame on disk: {one.bytes_per_frame:,.0f} (raw {raw:,}: {raw / one.bytes_per_frame:.1f}x smaller); "
-          f"file {one.file_bytes / 1e6:.2f} MB for {one.n_frames + one.n_final} frames")
-    same = runs[1][1] == bare_digest and runs[2][1] == bare_digest and one.content_sha256 == two.content_sha256
+    print(f"scaling: 2 processes / 1 process = {two[0] / one[0]:.2f}x wall clock")
+    print(f"rendering phase only (workers started to last unit back): 1 process "
+          f"{res1.rendered_frames / res1.render_seconds:.1f} frames/s, 2 processes "
+          f"{res2.rendered_frames / res2.render_seconds:.1f} frames/s")
+    print(f"every round (frames/s): bare {', '.join(f'{b[0]:.1f}' for b in bare)}; 1 process "
+          f"{', '.join(f'{r[0]:.1f}' for r in runs[1])}; 2 processes {', '.join(f'{r[0]:.1f}' for r in runs[2])}")
+    print(f"bytes per frame on disk: {res1.bytes_per_frame:,.0f} (raw {raw:,}: {raw / res1.bytes_per_frame:.1f}x "
+          f"smaller); file {res1.file_bytes / 1e6:.2f} MB for {res1.n_frames + res1.n_final} frames")
+    same = len(digests) == 1 and all(r[3] in digests for p in runs for r in runs[p]) and len(
+        {r[2].content_sha256 for p in runs for r in runs[p]}) == 1
     print(f"frames equal the bare loop's bit for bit, and 1 and 2 processes write the same file: {'yes' if same else 'NO'}")
-    print("ratios divide frames/s of the same run; 2 processes want 2 free cores (on a shared machine they get less)")
+    print("frames/CPU-s counts every CPU second of the run (driver and workers; the bare loop's own), which a shared "
+          "machine's load does not change; 2 processes want 2 free cores for their wall-clock rate")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,16 @@ file), :mod:`~pplkit.record.policies` (one class per behaviour kind, with its lo
 Record never imports :mod:`pplkit.label`: labels are made from the file, not the loop.
 """
 
-from pplkit.record.recorder import Behaviour, RecordResult, record_rollouts, zoo_behaviours
+from typing import Any
 
 __all__ = ["Behaviour", "RecordResult", "record_rollouts", "zoo_behaviours"]
+
+
+def __getattr__(name: str) -> Any:
+    # The recorder (torch, SB3) is imported when one of its names is used, not by every import of
+    # a module of this package: a render worker needs sim_state and journal, and would pay seconds.
+    if name in __all__:
+        from pplkit.record import recorder
+
+        return getattr(recorder, name)
+    raise AttributeError(f"module 'pplkit.record' has no attribute {name!r}")

@@ -53,6 +53,16 @@ def _diff(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     return [k for k in keys if old.get(k) != new.get(k)]
 
 
+def _savez_fast(handle: Any, arrays: dict[str, np.ndarray]) -> None:
+    """``np.savez_compressed`` at zlib level 1: a few times faster than its level 6, nearly as small for frames."""
+    import zipfile
+
+    with zipfile.ZipFile(handle, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
+        for key, value in arrays.items():
+            with archive.open(f"{key}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+
+
 class Journal:
     """The journal folder of one recording (open it with :meth:`open`).
 
@@ -147,12 +157,15 @@ class Journal:
         return done
 
     def append(self, policy: int, episode: int, arrays: dict[str, np.ndarray], *, compressed: bool = False) -> Path:
-        """Write one completed episode's arrays atomically (temp name, then rename); ``compressed``: zip-deflated."""
+        """Write one completed episode's arrays atomically (temp name, then rename); ``compressed``: deflated (level 1)."""
         final = self.folder / _chunk_name(policy, episode)
         try:
             # No fsync: a chunk a power loss empties is dropped on load and re-recorded.
             with replace_via_temp(final, durable=False) as tmp, open(tmp, "wb") as handle:
-                (np.savez_compressed if compressed else np.savez)(handle, **arrays)
+                if compressed:
+                    _savez_fast(handle, arrays)
+                else:
+                    np.savez(handle, **arrays)
         except OSError as exc:
             raise PplkitError(
                 f"could not write episode {episode} of policy row {policy} to the journal {self.folder}: {exc.strerror or exc}",
