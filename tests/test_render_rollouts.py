@@ -128,13 +128,19 @@ def test_two_processes_render_the_same_file_as_one(files, render_backend):
 
 
 def test_reading_a_rendered_recording_leaves_frames_on_disk_and_label_export_work(files):
+    import tracemalloc
+
     from pplkit.storage.rollouts import read_rollouts
 
-    arrays, _ = read_arrays(files / "rollouts.h5", kinds=("rollouts",))
-    assert isinstance(arrays["frames/image"], DiskArray) and isinstance(arrays["frames/final_image"], DiskArray)
-    assert isinstance(arrays["steps/observations"], np.ndarray)
-    r = read_rollouts(files / "rollouts.h5")
-    assert r.n_steps == 60 and not any(isinstance(v, DiskArray) for v in vars(r).values())
+    frame_bytes = 63 * 64 * 64 * 3  # 774 KB of frames; the steps of 60 rows are a few dozen KB
+    arrays, _ = read_arrays(files / "rollouts.h5", kinds=("rollouts",), names=["frames/image"])
+    assert arrays["frames/image"].nbytes == 60 * 64 * 64 * 3  # (read_frames asks for them by name)
+    for lazy in (False, True):
+        tracemalloc.start()
+        r = read_rollouts(files / "rollouts.h5", lazy=lazy)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert r.n_steps == 60 and peak < frame_bytes / 2, (lazy, peak)
     labels = files / "labels-live.h5"
     result = _invoke(["label", files / "rollouts.h5", "--score", "reward", "--segments", "6", "--segment-length", "5",
                       "--out", labels])

@@ -672,10 +672,6 @@ def read_json_attr(f: h5py.File | h5py.Group, key: str, path: Path | str) -> Any
         raise DatasetFileError(f"{path}: attribute {key!r} is not valid JSON") from exc
 
 
-# Arrays that a read of "every array" of a file returns as on-disk views, never in memory.
-NEVER_READ_WHOLE = ("frames/",)
-
-
 def read_arrays(
     path: Path | str, kinds: tuple[str, ...] | None = None, names: list[str] | None = None,
     lazy: tuple[str, ...] = (),
@@ -685,16 +681,11 @@ def read_arrays(
     Strings come back as ``object`` arrays of ``str``. Numeric arrays whose name starts with
     one of the ``lazy`` prefixes (e.g. ``"steps/"``) come back as read-only on-disk views
     (:class:`pplkit.storage.views.DiskArray`, sharing one handle of the file), checked the
-    same way but not read. Rendered frames (:data:`NEVER_READ_WHOLE`) asked for implicitly
-    (``names=None``) are always views: a rollouts file recorded with ``--render`` holds
-    gigabytes of them, which its readers (labelling, exports) must not pull into memory.
-    Checksums are not verified here (``pplkit validate`` does that).
+    same way but not read. Checksums are not verified here (``pplkit validate`` does that).
     """
     from pplkit.storage.views import DiskArray, FileHandle
 
     path = Path(path)
-    if names is None:
-        lazy = (*lazy, *NEVER_READ_WHOLE)
     handle = FileHandle(path, kinds) if lazy else None
     with open_h5(path, kinds) as f:
         try:

@@ -25,8 +25,6 @@ import numpy as np
 
 # Rows per read of blocks() and at most per slab of an indexed read.
 SLAB_ROWS = 1 << 16
-# A block of blocks() holds at most this many bytes (a 64×64 frame is 12 KiB: 1365 frames).
-BLOCK_BYTES = 16 << 20
 # Sorted rows further apart than this are read as separate slabs.
 GAP_ROWS = 1024
 
@@ -132,11 +130,8 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
         return out if dtype is None else out.astype(dtype, copy=False)
 
     # ---- reads
-    def blocks(self, rows: int | None = None) -> Iterator[np.ndarray]:
-        """The rows in order, ``rows`` at a time (default: :data:`SLAB_ROWS`, at most :data:`BLOCK_BYTES` a block)."""
-        if rows is None:
-            row_bytes = max(1, int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize)
-            rows = max(1, min(SLAB_ROWS, BLOCK_BYTES // row_bytes))
+    def blocks(self, rows: int = SLAB_ROWS) -> Iterator[np.ndarray]:
+        """The rows in order, ``rows`` at a time."""
         for lo in range(0, self.shape[0], rows):
             yield self._read(slice(lo, min(self.shape[0], lo + rows)))
 
