@@ -11,11 +11,11 @@ button-press-v3 oracle (``datasets/oracles/button-press-v3``, a 256×256 SB3 SAC
 * pplkit (:func:`pplkit.label.scores.compute_scores`): the distinct covered steps once, segment
   scores from discounted suffix sums.
 
-Both draw the sampled actions from :class:`pplkit.label.scores.StepNoise` (keyed by step), so their
+Both draw the sampled actions from :class:`pplkit.label.step_noise.StepNoise` (keyed by step), so their
 scores must agree to float32 rounding.
 
 Part 2, speed of the critic pass. (state, action) pairs per second of the pass as ``pplkit label``
-runs it — :func:`pplkit.label.scores.evaluate_values`, the function ``compute_scores`` calls, at
+runs it — :func:`pplkit.label.critic.evaluate_values`, the function ``compute_scores`` calls, at
 the default ``--batch-size`` 65,536 and N = 64 — against a bare ``model.critic(obs, act)``
 forward of the same critic on batches of 16,384 pairs, in alternating rounds on the same pair
 count (median), each with wall, user and system seconds (``resource.getrusage``) and minor page
@@ -36,7 +36,7 @@ back with ``munmap`` on free, so every batch took ~65,000 page faults of kernel-
 pages — about one fault per (state, action) pair, a quarter to a third of the pass's CPU time as
 system time (part 3 on the 2-core machine: 3,143,592 faults, 11.3 s sys of 46.4 s CPU). The
 hidden layers now go into buffers reused from batch to batch
-(:class:`pplkit.label.scores.Workspace`, ``torch.addmm(…, out=…)``: the same kernels on the same
+(:class:`pplkit.label.critic.Workspace`, ``torch.addmm(…, out=…)``: the same kernels on the same
 shapes, bit-identical scores): 32,762 faults (the buffers' first touch), 0.1 s sys. Not the
 cause: float64 → float32 copies (the observations are float32 already), StepNoise pages (64 KiB
 each), thread oversubscription (futex waits cost wall time, not system time). The bare forward
@@ -110,7 +110,7 @@ def synthetic_rollouts(episodes: int, steps: int, seed: int = 0):
 
 def cpl_per_segment(model, rollouts, segments, gamma: float, n: int, seed: int, batch_size: int) -> np.ndarray:
     """CPL's procedure: Q and V (N sampled actions) at every step of every segment, then Σ γ^k (Q − V)."""
-    from pplkit.label.scores import STREAM_VALUE_ACTIONS, StepNoise
+    from pplkit.label.step_noise import STREAM_VALUE_ACTIONS, StepNoise
 
     noise = StepNoise(seed, STREAM_VALUE_ACTIONS, n, 4)
     L = segments.length
@@ -215,7 +215,7 @@ def bare_rounds(model, pairs: int, batch: int = BARE_BATCH) -> Usage:
 
 def pass_rounds(model, alpha: float, rollouts, steps: np.ndarray, config) -> Usage:
     """The critic pass of ``pplkit label`` at ``steps``: :func:`evaluate_values`, as ``estimate_steps`` calls it, timed."""
-    from pplkit.label.scores import evaluate_values
+    from pplkit.label.critic import evaluate_values
     from pplkit.record.policies import ActionScaler
 
     unit = ActionScaler(rollouts.action_space).scale(rollouts.actions)
@@ -226,7 +226,7 @@ def pass_rounds(model, alpha: float, rollouts, steps: np.ndarray, config) -> Usa
 
 def value_batch(config) -> int:
     """States per batch of the critic pass."""
-    from pplkit.label.scores import value_batch_states
+    from pplkit.label.critic import value_batch_states
 
     return value_batch_states(config)
 
@@ -303,8 +303,9 @@ def main() -> int:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    from pplkit.label.critic import CriticConfig
     from pplkit.label.labeller import LabelConfig, load_label_oracle
-    from pplkit.label.scores import CriticConfig, compute_scores
+    from pplkit.label.scores import compute_scores
     from pplkit.label.segments import sample_segments
 
     threads, why = label_threads()

@@ -12,7 +12,7 @@ raised to ``--long`` steps (default 1,200), labelled as if the limit were ``--ho
 * ``bootstrap`` (pplkit's default): the first T steps plus γ^(T−t) C, C = the mean KL of the
   episode's last W steps / (1 − γ), W = round(1/(1 − γ)) = 100 (:mod:`pplkit.label.truncation`).
 
-The KL is pplkit's own (:func:`pplkit.label.scores.evaluate_kl`: closed form for ``sac``,
+The KL is pplkit's own (:func:`pplkit.label.critic.evaluate_kl`: closed form for ``sac``,
 Monte-Carlo for ``gaussian-noise`` and ``random``). The oracle is a small SB3 SAC trained here
 (64×64, ``--train-steps``); the behaviour policies are two of its earlier checkpoints (``sac``),
 the oracle with Gaussian action noise σ = 0.3 (``gaussian-noise``) and ``random``. The error
@@ -64,7 +64,7 @@ def train_oracle(steps: int, checkpoints: tuple[int, ...], seed: int):
 
 def measure(kl: np.ndarray, lengths: np.ndarray, horizon: int, gamma: float, window: int | None, last: int):
     """(truth, zero, bootstrap) K over the first ``horizon`` steps of each episode: three (E, horizon) arrays."""
-    from pplkit.label.scores import EpisodeLayout, future_kl
+    from pplkit.label.discounting import EpisodeLayout, future_kl
     from pplkit.label.truncation import tail_values
 
     E = len(lengths)
@@ -91,7 +91,7 @@ def main() -> int:
     args = parser.parse_args()
     torch.set_num_threads(1)
     from pplkit.envs import describe_env
-    from pplkit.label.scores import CriticConfig, evaluate_kl
+    from pplkit.label.critic import CriticConfig, evaluate_kl
     from pplkit.oracle.load import entropy_coefficient
     from pplkit.record.recorder import behaviour_from_model, random_behaviour, record_rollouts
 

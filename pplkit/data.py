@@ -20,6 +20,8 @@ from pplkit.errors import PplkitError
 
 DATA_ENV = "PPLKIT_DATA"
 DATA_PACKAGE = "pplkit.datasets"
+# How files name a path inside the data folder: the same in every checkout and installation.
+DATA_SCHEME = "pplkit-data:"
 
 
 def data_dir() -> Path:
@@ -48,3 +50,22 @@ def recipes_dir() -> Path:
 def oracles_dir() -> Path:
     """The folder of the shipped oracles, one policy zoo per task (``oracles/TASK-v3``)."""
     return data_dir() / "oracles"
+
+
+def portable_path(path: Path | str) -> str:
+    """``path`` as pplkit stores it in a file: ``pplkit-data:<path in the data folder>`` for the
+    shipped data (a shipped oracle's checkpoint), else the absolute path.
+
+    A file's arrays then do not depend on where pplkit is checked out or installed, so the
+    same recipe built from two checkouts has the same content checksum.
+    """
+    resolved = Path(path).expanduser().resolve()
+    try:
+        root = data_dir()
+    except PplkitError:
+        return str(resolved)
+    try:
+        return DATA_SCHEME + resolved.relative_to(root).as_posix()
+    except ValueError:
+        return str(resolved)
+

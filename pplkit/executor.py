@@ -5,7 +5,7 @@ runs the stage): a chunk of a recording returns its episodes' arrays, a chunk of
 pass its per-step values, an oracle training its run folder's files. The driver writes every
 file itself with the usual atomic writers, so a stage gives the same files whichever executor
 ran its units. The stages decide what a unit is (:func:`pplkit.record.record_rollouts`,
-:func:`pplkit.label.scores.estimate_steps`, :func:`pplkit.build.build`); this module only runs them.
+:func:`pplkit.label.critic_pass.estimate_steps`, :func:`pplkit.build.build`); this module only runs them.
 
 * :class:`LocalExecutor` runs units one after another in this process.
 * :class:`pplkit.build.ray_executor.RayExecutor` submits them as Ray tasks (``pplkit build

@@ -150,7 +150,8 @@ class PreferenceDataset:
         try:
             datasets = list_arrays(f)
             names = [n for n in datasets if spec_for(n) is not None]
-            missing = [s.name for s in specs_for_kind("dataset") if s.is_required("dataset") and "*" not in s.name and s.name not in datasets]
+            missing = [s.name for s in specs_for_kind("dataset")
+                       if s.is_required("dataset") and "*" not in s.name and s.name not in datasets]
             if missing:
                 raise DatasetFileError(f"{self.path} lacks required array {missing[0]}", "the file is damaged or incomplete; re-export it")
             if not any(n.startswith("scores/") for n in names):

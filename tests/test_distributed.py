@@ -25,7 +25,7 @@ from pplkit.build.recipe import load_recipe
 from pplkit.cli.app import app
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor, LocalExecutor, Unit, unit_count
-from pplkit.label.scores import critic_chunks
+from pplkit.label.critic_pass import critic_chunks
 from tests.fixtures_recipe import recipe_text, write_recipe
 from tests.fixtures_zoo import make_zoo
 

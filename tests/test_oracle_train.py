@@ -131,6 +131,18 @@ def test_evaluation_schedule_does_not_change_training(tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
+def test_training_writes_nothing_outside_its_run_folder(tmp_path, monkeypatch):
+    """SB3's default logger would make an empty ``SB3-<time>`` folder in the temp directory per run."""
+    import tempfile
+
+    temp = tmp_path / "temp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    train_oracle(TrainConfig(**dict(TINY, steps=300, checkpoint_every=10_000, milestones=(-5000.0,))), tmp_path / "run")
+    assert list(temp.iterdir()) == []
+
+
 def test_resume_after_sigkill_keeps_milestones(tmp_path):
     out = tmp_path / "run"
     code = (

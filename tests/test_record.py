@@ -141,6 +141,28 @@ def test_same_seed_identical_arrays_other_seed_differs(zoo):
     np.testing.assert_allclose(a.log_prob[a.policy == 1], -math.log(4.0), rtol=1e-6)
 
 
+def test_a_shipped_zoo_records_the_same_arrays_wherever_pplkit_is_installed(zoo, tmp_path, monkeypatch):
+    """Checkpoint paths inside the data folder are stored as ``pplkit-data:…``, not as this checkout's path."""
+    import shutil
+
+    shas, paths = [], []
+    for name in ("checkout-a", "elsewhere/checkout-b"):
+        data = tmp_path / name / "datasets"
+        shutil.copytree(zoo.folder, data / "oracles" / "pendulum")
+        monkeypatch.setenv("PPLKIT_DATA", str(data))
+        shipped = load_zoo(data / "oracles" / "pendulum")
+        r = record_rollouts(shipped.env, zoo_behaviours(shipped, ["0.2"], kind="sac"), episodes=1, seed=5,
+                            max_episode_steps=10).rollouts
+        shas.append(arrays_sha(r))
+        paths.append(r.policies[0].checkpoint_path)
+    assert shas[0] == shas[1]
+    assert paths[0] == paths[1] and paths[0].startswith("pplkit-data:oracles/pendulum/")
+    monkeypatch.setenv("PPLKIT_DATA", str(tmp_path / "checkout-a" / "datasets"))
+    outside = record_rollouts(zoo.env, zoo_behaviours(zoo, ["0.2"], kind="sac"), episodes=1, seed=5,
+                              max_episode_steps=10).rollouts.policies[0].checkpoint_path
+    assert Path(outside).is_absolute() and Path(outside).is_file()
+
+
 def test_steps_mode_records_whole_episodes(zoo, tmp_path):
     r = record_rollouts(zoo.env, random_behaviour(make_env(zoo.env).action_space), steps=70, max_episode_steps=30,
                         num_envs=4, out=tmp_path / "steps.h5").rollouts

@@ -11,20 +11,11 @@ import torch
 from pplkit.distributions import gaussian_kl
 from pplkit.distributions import squashed_log_prob as sb3_squashed_log_prob
 from pplkit.errors import PplkitError
-from pplkit.label.scores import (
-    STREAM_VALUE_ACTIONS,
-    CriticConfig,
-    EpisodeLayout,
-    StepNoise,
-    WindowWeights,
-    compute_scores,
-    evaluate_kl,
-    evaluate_values,
-    future_kl,
-    parse_score_models,
-    window_sums,
-)
+from pplkit.label.critic import CriticConfig, evaluate_kl, evaluate_values
+from pplkit.label.discounting import EpisodeLayout, WindowWeights, future_kl, window_sums
+from pplkit.label.scores import compute_scores, parse_score_models
 from pplkit.label.segments import Segments, make_pairs, sample_segments
+from pplkit.label.step_noise import STREAM_VALUE_ACTIONS, StepNoise
 from pplkit.record.policies import ActionScaler
 from tests.fixtures_rollouts import default_policies, synthetic_rollouts, tiny_sac
 
@@ -176,7 +167,7 @@ def test_step_noise_depends_only_on_the_step():
 
 
 def test_critic_split_equals_the_plain_critic(model):
-    from pplkit.label.scores import CriticOnActions
+    from pplkit.label.critic import CriticOnActions
 
     gen = torch.Generator().manual_seed(0)
     obs, acts = torch.randn((7, 3), generator=gen), torch.rand((7, 5, 1), generator=gen) * 2 - 1
@@ -191,14 +182,14 @@ def test_critic_split_equals_the_plain_critic(model):
 
 def _allocating_critic(model, obs, acts, reduce="mean"):
     """CriticOnActions without its workspace (autograd on: every layer allocates, as before buffers)."""
-    from pplkit.label.scores import CriticOnActions
+    from pplkit.label.critic import CriticOnActions
 
     with torch.enable_grad():
         return CriticOnActions(model, reduce)(obs, acts).detach()
 
 
 def test_critic_workspace_is_bit_identical_to_allocating_layers(model):
-    from pplkit.label.scores import CriticOnActions
+    from pplkit.label.critic import CriticOnActions
 
     gen = torch.Generator().manual_seed(1)
     obs, acts = torch.randn((9, 3), generator=gen), torch.rand((9, 6, 1), generator=gen) * 2 - 1
@@ -211,7 +202,7 @@ def test_critic_workspace_is_bit_identical_to_allocating_layers(model):
 
 
 def test_critic_workspace_is_reused_and_leaks_nothing_between_batches(model):
-    from pplkit.label.scores import CriticOnActions
+    from pplkit.label.critic import CriticOnActions
 
     gen = torch.Generator().manual_seed(2)
     obs, acts = torch.randn((12, 3), generator=gen), torch.rand((12, 5, 1), generator=gen) * 2 - 1
@@ -233,7 +224,7 @@ def test_critic_workspace_is_reused_and_leaks_nothing_between_batches(model):
 
 def test_values_are_bit_identical_with_and_without_the_workspace(model, monkeypatch):
     """evaluate_values over several batches (the last one partial) gives the same floats as allocating layers."""
-    import pplkit.label.scores as scores
+    import pplkit.label.critic as critic
 
     r = synthetic_rollouts(lengths=(40,), seed=4)
     steps = np.arange(40)
@@ -241,12 +232,12 @@ def test_values_are_bit_identical_with_and_without_the_workspace(model, monkeypa
     config = CriticConfig(value_samples=16, batch_size=17 * 7)  # 7 states a batch: 6 batches, the last of 5
     reused = evaluate_values(model, ALPHA, r.observations, unit, steps, config)
 
-    class Allocating(scores.CriticOnActions):
+    class Allocating(critic.CriticOnActions):
         def __call__(self, obs, actions):
             with torch.enable_grad():
                 return super().__call__(obs, actions).detach()
 
-    monkeypatch.setattr(scores, "CriticOnActions", Allocating)
+    monkeypatch.setattr(critic, "CriticOnActions", Allocating)
     allocating = evaluate_values(model, ALPHA, r.observations, unit, steps, config)
     for x, y in zip(reused, allocating):
         np.testing.assert_array_equal(x, y)

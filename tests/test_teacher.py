@@ -245,14 +245,15 @@ def test_behaviour_read_from_a_pplkit_policy(model):
 
 
 def test_step_noise_keys_draw_as_their_keys():
-    from pplkit.label.scores import StepNoise
+    from pplkit.label.step_noise import StepNoise
 
     keys = np.array([130, 3, 64, 3, 7])
     keyed = StepNoise(9, 2, 5, 3, keys=keys).draw(np.array([4, 0, 1, 2, 3]))
     assert torch.equal(keyed, StepNoise(9, 2, 5, 3).draw(keys[[4, 0, 1, 2, 3]]))
     assert torch.equal(keyed[2], keyed[4])  # rows 1 and 3 share key 3: the same draws
     with pytest.raises(ValueError, match="executor"):
-        from pplkit.label.scores import CriticConfig, estimate_steps
+        from pplkit.label.critic import CriticConfig
+        from pplkit.label.critic_pass import estimate_steps
 
         estimate_steps(None, 0.0, synthetic_rollouts(), None, None, CriticConfig(), executor=object(), noise_keys=keys)
 

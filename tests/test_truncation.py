@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from pplkit.errors import PplkitError
-from pplkit.label.scores import EpisodeLayout, PolicyRegretScore, future_kl
+from pplkit.label.discounting import EpisodeLayout, future_kl
+from pplkit.label.scores import PolicyRegretScore
 from pplkit.label.segments import Segments
 from pplkit.label.truncation import check_tail, default_window, describe, tail_rows, tail_values
 

@@ -8,7 +8,11 @@
 
 Modules: :mod:`~pplkit.label.labeller` (the stage: checks, seeds, provenance),
 :mod:`~pplkit.label.segments` (windows inside episodes and pairings),
-:mod:`~pplkit.label.scores` (score models and the shared per-step critic pass),
+:mod:`~pplkit.label.scores` (the score models: segment scores from per-step quantities),
+:mod:`~pplkit.label.critic` (the oracle's Q, V, V_soft and KL at recorded steps),
+:mod:`~pplkit.label.critic_pass` (those passes over a run's steps, here or as executor units),
+:mod:`~pplkit.label.discounting` (discounted sums within episodes, in O(T)),
+:mod:`~pplkit.label.step_noise` (seeded draws keyed by step, so batching changes no number),
 :mod:`~pplkit.label.truncation` (the KL tail of policy-regret after a time-limited episode's end),
 :mod:`~pplkit.label.preferences` (label models, teacher corruptions, policy labels),
 :mod:`~pplkit.label.analysis` (label balance, score agreement, plots of a labels file).

@@ -29,6 +29,8 @@ import numpy as np
 from pplkit._version import __version__
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor
+from pplkit.label.critic import CriticConfig, PassStats, ProgressFn, check_gamma
+from pplkit.label.discounting import WindowWeights
 from pplkit.label.preferences import (
     STREAM_POLICY_LABEL_NOISE,
     PairLabels,
@@ -38,22 +40,15 @@ from pplkit.label.preferences import (
     make_policy_labels,
 )
 from pplkit.label.scores import (
-    NOISE_PAGE_STEPS,
     SCORE_MODELS,
-    STREAM_KL,
-    STREAM_VALUE_ACTIONS,
-    CriticConfig,
-    PassStats,
-    ProgressFn,
     SegmentScores,
-    WindowWeights,
     check_densities,
-    check_gamma,
     check_oracle_spaces,
     compute_scores,
     parse_score_models,
 )
 from pplkit.label.segments import PAIRINGS, Segments, make_pairs, pair_count, sample_segments
+from pplkit.label.step_noise import NOISE_PAGE_STEPS, STREAM_KL, STREAM_VALUE_ACTIONS
 from pplkit.label.truncation import DEFAULT_TAIL, check_tail
 from pplkit.label.truncation import describe as describe_tail
 from pplkit.storage.atomic import claim_output, refuse_output_onto_inputs

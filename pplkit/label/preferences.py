@@ -36,7 +36,7 @@ Policy labels (PPL) per segment: ``true`` — the recorded policy row, per-step 
 distribution parameters; ``pseudo`` — PPL-deterministic: every logged action treated as
 coming from a deterministic policy, log-prob 0 and parameters NaN; ``noisy`` — the true labels
 with seeded N(0, σ²) noise added to the log-probs. The noise is a property of the recorded
-step, drawn once per step: step row t gets σ ε_t with ε_t from :class:`pplkit.label.scores.StepNoise`
+step, drawn once per step: step row t gets σ ε_t with ε_t from :class:`pplkit.label.step_noise.StepNoise`
 (stream :data:`STREAM_POLICY_LABEL_NOISE`, pages of steps seeded ``[seed, 6, page]``), so two
 overlapping segments that share a step carry the same noisy log-prob there.
 """
@@ -51,8 +51,8 @@ import numpy as np
 import torch
 
 from pplkit.errors import PplkitError
-from pplkit.label.scores import StepNoise
 from pplkit.label.segments import Segments
+from pplkit.label.step_noise import StepNoise
 from pplkit.storage.labels import POLICY_LABEL_MODES, PolicyLabels
 from pplkit.storage.views import gather
 
@@ -258,7 +258,7 @@ def policy_label_noise(seed: int, rows: np.ndarray) -> np.ndarray:
     """ε_t ~ N(0, 1) of the recorded step rows ``rows`` (any shape), float64 of that shape.
 
     A pure function of (seed, step row): the same step gets the same ε in every segment and
-    whatever else is drawn (:class:`pplkit.label.scores.StepNoise`, stream 6).
+    whatever else is drawn (:class:`pplkit.label.step_noise.StepNoise`, stream 6).
     """
     rows = np.asarray(rows, dtype=np.int64)
     if rows.size == 0:
@@ -276,7 +276,7 @@ def make_policy_labels(
 
     ``true``/``noisy`` need recorded log-probs (not NaN) at every step of every segment;
     ``noisy`` adds σ ε_t per recorded step t, ε from :func:`policy_label_noise` under ``seed``
-    (drawn for step ``noise_keys[t]`` when given, as :class:`pplkit.label.scores.StepNoise`).
+    (drawn for step ``noise_keys[t]`` when given, as :class:`pplkit.label.step_noise.StepNoise`).
     """
     if mode not in POLICY_LABEL_MODES:
         raise PplkitError(f"unknown --policy-labels mode {mode!r}", f"use one of {', '.join(POLICY_LABEL_MODES)}")

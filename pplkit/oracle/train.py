@@ -782,6 +782,8 @@ def train_oracle(
 
 def _train_locked(config: TrainConfig, out: Path, desc: EnvDescription, milestones: tuple[float, ...], resume: bool,
                   stored: dict[str, Any] | None, reporter: TrainReporter, command: str | None) -> Zoo:
+    from stable_baselines3.common.logger import Logger
+
     from pplkit.oracle.replay import DemoSAC as SAC  # SB3's SAC, plus the optional demo BC step
 
 
@@ -812,6 +814,9 @@ def _train_locked(config: TrainConfig, out: Path, desc: EnvDescription, mileston
         policy_kwargs=_policy_kwargs(config), seed=config.seed, device="cpu", verbose=0,
         target_entropy="auto" if config.target_entropy is None else float(config.target_entropy),
     )
+    # SB3's default logger makes an empty SB3-<time> folder in the temp directory at every learn();
+    # a logger without outputs keeps the values (the callback reads them) and writes nothing.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     start_step = 0
     if pointer:  # the same fresh model, then the saved state loaded into it (no unpickling)
         from pplkit.oracle.resume import load_resume_files

@@ -42,6 +42,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from pplkit.data import portable_path
 from pplkit.envs import EnvDescription, describe_env, episode_goal, has_success_signal, make_env, step_success
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor, Unit, unit_count
@@ -238,7 +239,7 @@ def zoo_behaviours(
         if path not in cache:
             cache[path] = load_zoo_model(zoo, entry)[1]
         out.append(behaviour_from_model(
-            cache[path], kind, policy_id=entry.id, sigma=sigma, checkpoint_path=str(path),
+            cache[path], kind, policy_id=entry.id, sigma=sigma, checkpoint_path=portable_path(path),
             checkpoint_sha256=entry.sha256, train_step=entry.train_step,
             success_rate=entry.success_rate if entry.metric == "success_rate" else float("nan"),
             success_episodes=entry.success_episodes if entry.metric == "success_rate" else 0,

@@ -114,7 +114,10 @@ ARRAYS: tuple[ArraySpec, ...] = (
     # ---- per behaviour policy (P rows)
     _a("policies/id", "str", ("P",), "-", "stable policy id, e.g. sac-step120000-sr0.50", ALL_KINDS),
     _a("policies/kind", "str", ("P",), "-", "sac | gaussian-noise | random | deterministic", ALL_KINDS),
-    _a("policies/checkpoint_path", "str", ("P",), "-", "checkpoint the policy came from ('' for random)", ALL_KINDS),
+    _a("policies/checkpoint_path", "str", ("P",), "-",
+       "checkpoint the policy came from ('' for random): `pplkit-data:oracles/…` for a shipped oracle (a path "
+       "inside pplkit's data folder, the same in every installation), else an absolute path; "
+       "`metaworld.policies:<class>` for the scripted expert", ALL_KINDS),
     _a("policies/checkpoint_sha256", "str", ("P",), "-", "SHA-256 of the checkpoint file ('' for random)", ALL_KINDS),
     _a("policies/train_step", "int64", ("P",), "env steps", "training step of the checkpoint; -1 where none", ALL_KINDS),
     _a("policies/success_rate", "float64", ("P",), "fraction", "measured success rate of the checkpoint (NaN where unknown)", ALL_KINDS),

@@ -28,6 +28,7 @@ import numpy as np
 
 from pplkit.envs import EnvDescription
 from pplkit.errors import PplkitError
+from pplkit.label.critic import PassStats
 from pplkit.label.labeller import (
     LabelConfig,
     LabelledPairs,
@@ -36,7 +37,6 @@ from pplkit.label.labeller import (
     load_label_oracle,
     require_oracle,
 )
-from pplkit.label.scores import PassStats
 from pplkit.storage.labels import PolicyLabels
 from pplkit.teacher.queries import SegmentPairs
 
