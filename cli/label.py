@@ -56,7 +56,8 @@ def label(
     segments: int = typer.Option(20000, "--segments", help="Number of segments K."),
     segment_length: int = typer.Option(64, "--segment-length", help="Steps per segment L."),
     pairing: str = typer.Option("sparse", "--pairing", help="dense (all K(K−1)/2 pairs) or sparse (K/2 disjoint pairs)."),
-    policies: str | None = typer.Option(None, "--policies", help="Heterogeneous mix: ID=share,ID=share (shares sum to 1)."),
+    policies: str | None = typer.Option(
+        None, "--policy-shares", help="Heterogeneous mix: the share of segments from each policy, ID=share,ID=share (sum 1)."),
     seed: int = typer.Option(0, "--seed", help="Seed of every random draw."),
     policy_labels: str | None = typer.Option(None, "--policy-labels", help="Attach policy labels: true, pseudo or noisy."),
     policy_label_noise: float | None = typer.Option(

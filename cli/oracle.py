@@ -13,6 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from pplkit.cli.errors import on_interrupt
+from pplkit.cli.policies import POLICY_HELP, policy_keys
 from pplkit.errors import PplkitError
 
 console = Console()
@@ -235,7 +236,7 @@ def train(
 @oracle_app.command("eval")
 def evaluate(
     source: Path = typer.Argument(..., help="A zoo folder, its zoo.json, or a checkpoint .zip."),
-    policy: list[str] = typer.Option([], "--policy", help="Policy id or alias (oracle, 0.5); repeat it; default every policy."),
+    policy: list[str] = typer.Option([], "--policy", "--policies", help=f"{POLICY_HELP}; default every policy."),
     episodes: int = typer.Option(20, "--episodes", help="Episodes per policy."),
     seed: int = typer.Option(0, "--seed", help="Seed of the evaluation envs and action noise."),
     env: str | None = typer.Option(None, "--env", help="Env for a bare .zip without zoo.json (task or Gymnasium id)."),
@@ -251,7 +252,7 @@ def evaluate(
 
     if episodes <= 0:
         raise PplkitError(f"--episodes must be positive, got {episodes}", "pass a number ≥ 1")
-    targets = resolve_policies(source, policy, env=env, max_episode_steps=max_episode_steps)
+    targets = resolve_policies(source, policy_keys(policy), env=env, max_episode_steps=max_episode_steps)
     kind = "deterministic" if deterministic else "stochastic"
     t = Table(title=f"evaluation of {source} ({episodes} episodes each, {kind} policy, seed {seed})")
     for col in ("policy", "train step", "recorded", "success", "mean return ± std", "mean length", "seconds"):
@@ -271,7 +272,7 @@ def evaluate(
 def pack(
     source: Path = typer.Argument(..., help="A zoo folder (the --out of pplkit oracle train)."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder to write the packed zoo to."),
-    policy: list[str] = typer.Option([], "--policy", help="Policy ids or aliases to keep; default every policy."),
+    policy: list[str] = typer.Option([], "--policy", "--policies", help=f"{POLICY_HELP}: the policies to keep; default every policy."),
     evals: bool = typer.Option(True, "--evals/--no-evals", help="Copy evals.jsonl with the zoo."),
     force: bool = typer.Option(False, "--force", help="Replace checkpoints already in --out."),
 ) -> None:
@@ -281,7 +282,7 @@ def pack(
     """
     from pplkit.oracle.pack import pack_zoo
 
-    zoo, sizes = pack_zoo(source, out, policies=policy or None, copy_evals=evals, force=force)
+    zoo, sizes = pack_zoo(source, out, policies=policy_keys(policy) or None, copy_evals=evals, force=force)
     t = _zoo_table(zoo, f"packed zoo {zoo.folder}")
     console.print(t)
     before = sum(b for b, _ in sizes.values())

@@ -8,6 +8,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from pplkit.cli.policies import POLICY_HELP, policy_keys
 from pplkit.oracle.verify import raise_for_bad, verify_checkpoints
 
 console = Console()
@@ -15,7 +16,7 @@ console = Console()
 
 def show(
     source: Path = typer.Argument(..., help="A zoo folder, its zoo.json, or a checkpoint .zip."),
-    policy: list[str] = typer.Option([], "--policy", help="Policy id or alias (oracle, 0.5); repeat it; default every policy."),
+    policy: list[str] = typer.Option([], "--policy", "--policies", help=f"{POLICY_HELP}; default every policy."),
 ) -> None:
     """Show every checkpoint's sha256 and whether it matches zoo.json; exit 2 if one does not.
 
@@ -24,7 +25,7 @@ def show(
 
     Example: pplkit oracle show runs/bp --policy oracle
     """
-    checks = verify_checkpoints(source, policy or None)
+    checks = verify_checkpoints(source, policy_keys(policy) or None)
     table = Table(title=f"checkpoints of {source}")
     for col in ("id", "role", "train step", "file", "size", "sha256 (file)", "zoo.json"):
         table.add_column(col, overflow="fold")

@@ -10,6 +10,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from pplkit.cli.errors import on_interrupt, resume_argv
+from pplkit.cli.policies import POLICY_HELP, policy_keys
 from pplkit.envs import describe_env, has_success_signal, make_env
 from pplkit.errors import PplkitError
 from pplkit.oracle.zoo import load_zoo, off_target
@@ -30,17 +31,10 @@ COMPRESSIONS = ("none", "gzip", "lzf")
 DEFAULT_NOISE = 0.3  # CPL's rollout noise
 
 
-def _parse_policies(text: str) -> list[str]:
-    keys = [k.strip() for k in text.split(",") if k.strip()]
-    if not keys:
-        raise PplkitError(f"--policies {text!r} names no policy", "pass zoo ids or aliases, e.g. --policies 0.2,0.5 or --policies random")
-    return keys
-
-
 def record(
-    policies: str = typer.Option(
-        ..., "--policies", help="Comma-separated zoo ids or aliases (oracle, 0.5, sr0.50); 'random' = uniform actions; "
-                                "'scripted' = Meta-World's scripted expert with --noise."),
+    policies: list[str] = typer.Option(
+        [], "--policy", "--policies", help=f"{POLICY_HELP}; 'random' = uniform actions; "
+                                           "'scripted' = Meta-World's scripted expert with --noise. Required."),
     out: Path = typer.Option(..., "--out", "-o", help="Rollouts file to write (HDF5)."),
     zoo: Path | None = typer.Option(None, "--zoo", help="Policy zoo folder (from pplkit oracle train)."),
     episodes: int | None = typer.Option(None, "--episodes", help="Episodes per policy."),
@@ -56,18 +50,18 @@ def record(
     num_envs: int = typer.Option(8, "--num-envs", help="Envs stepped together in this process, one batched forward per step."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted recording of --out (same arguments)."),
     compression: str = typer.Option("none", "--compression", help="HDF5 compression: none | gzip | lzf."),
-    task: str | None = typer.Option(None, "--task", "--env", help="Environment, for --policies random without a zoo."),
+    task: str | None = typer.Option(None, "--task", "--env", help="Environment, for --policy random without a zoo."),
     sim_state: bool = typer.Option(True, "--sim-state/--no-sim-state",
                                    help="Store each step's simulator state (MuJoCo envs), so steps can be restored and rendered."),
 ) -> None:
     """Record rollouts of behaviour policies, every step tagged with policy id and exact log-prob.
 
-    Example: pplkit record --zoo zoo/ --policies 0.2,0.5 --kind gaussian-noise --episodes 100 --out rollouts.h5
-    (a scripted expert beside them: --policies 0.2,0.5,scripted --noise 0.3)
+    Example: pplkit record --zoo zoo/ --policy 0.2,0.5 --kind gaussian-noise --episodes 100 --out rollouts.h5
+    (a scripted expert beside them: --policy 0.2,0.5,scripted --noise 0.3; --policies is the same option)
     """
     if kind not in POLICY_KINDS:
         raise PplkitError(f"unknown --kind {kind!r}", f"use one of {', '.join(POLICY_KINDS)}")
-    keys = _parse_policies(policies)
+    keys = policy_keys(policies, required=True)
     if noise is not None and kind not in ("gaussian-noise", "scripted") and "scripted" not in keys:
         raise PplkitError(f"--noise applies to --kind gaussian-noise and the scripted expert, not {kind}",
                           "drop --noise or pass --kind gaussian-noise")
@@ -81,9 +75,9 @@ def record(
     if zoo is None:
         others = [k for k in keys if k not in ("random", "scripted")]
         if others:
-            raise PplkitError(f"policy {others[0]!r} needs a zoo", "pass --zoo DIR, or record --policies random --env TASK")
+            raise PplkitError(f"policy {others[0]!r} needs a zoo", "pass --zoo DIR, or record --policy random --env TASK")
         if task is None:
-            raise PplkitError(f"--policies {','.join(keys)} without --zoo needs an environment",
+            raise PplkitError(f"--policy {','.join(keys)} without --zoo needs an environment",
                               "pass --env TASK, e.g. --env button-press-v3")
         desc = describe_env(task)
         space = make_env(desc).action_space

@@ -63,7 +63,7 @@ CASES = [
     (["label", *LABEL, "--pairing", "triangular", "--out", "{out}/l.h5"], "unknown --pairing 'triangular'"),
     (["label", "{rollouts}", "--score", "reward", "--segments", "1", "--out", "{out}/l.h5"], "--segments 1"),
     (["label", *LABEL, "--policy-labels", "maybe", "--out", "{out}/l.h5"], "maybe"),
-    (["label", *LABEL, "--policies", "nobody=1.0", "--out", "{out}/l.h5"], "nobody"),
+    (["label", *LABEL, "--policy-shares", "nobody=1.0", "--out", "{out}/l.h5"], "nobody"),
     (["label", "{rollouts}", "--oracle", "{out}/nozoo", "--score", "advantage", "--out", "{out}/l.h5"], "does not exist"),
     (["label", *LABEL, "--gamma", "1.5", "--out", "{out}/l.h5"], "--gamma 1.5"),
     (["label", "{text}", "--score", "reward", "--out", "{out}/l.h5"], "not an HDF5 file"),

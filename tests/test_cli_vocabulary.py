@@ -83,3 +83,26 @@ def test_plot_makes_its_own_folder_but_not_missing_parents_like_every_writer(fil
     assert result.exit_code == 0, result.output
     assert sorted(p.suffix for p in (tmp_path / "plots").iterdir()) and all(
         p.suffix == ".png" for p in (tmp_path / "plots").iterdir())
+
+
+def test_policies_are_named_the_same_way_in_every_command(tmp_path):
+    """``--policy`` repeated, or a comma list, or ``--policies``: the same recording, bit for bit."""
+    from pplkit.storage.h5 import open_h5
+
+    base = ["record", "--env", "button-press-v3", "--episodes", "1", "--max-episode-steps", "5", "--seed", "3", "--no-sim-state"]
+    forms = {"repeated": ["--policy", "random", "--policy", "scripted"], "comma": ["--policy", "random,scripted"],
+             "plural": ["--policies", "random,scripted"]}
+    digests = {}
+    for name, form in forms.items():
+        out = tmp_path / f"{name}.h5"
+        result = runner.invoke(app, [*base, *form, "--out", str(out)])
+        assert result.exit_code == 0, result.output
+        with open_h5(out) as f:
+            digests[name] = (str(f.attrs["content_sha256"]), int(f.attrs["n_episodes"]))
+    assert len(set(digests.values())) == 1 and digests["comma"][1] == 2
+    missing = runner.invoke(app, [*base, "--out", str(tmp_path / "none.h5")])
+    assert missing.exit_code == 2 and missing.output.startswith("error: no policy given")
+    tree = command_tree()
+    for command in ("record", "oracle eval", "oracle pack", "oracle show"):
+        assert "--policy" in tree[command] and "--policies" in tree[command], command
+    assert "--policy-shares" in tree["label"] and "--policies" not in tree["label"]

@@ -259,10 +259,10 @@ def test_cli_reward_only_without_oracle(files, tmp_path):
         ("mixed.h5", ["--score", "regret"], "unknown score model 'regret'"),
         (
             "mixed.h5",
-            ["--score", "reward", "--segments", "4", "--segment-length", "5", "--policies", "sac-z=1"],
-            "--policies names 'sac-z'",
+            ["--score", "reward", "--segments", "4", "--segment-length", "5", "--policy-shares", "sac-z=1"],
+            "--policy-shares names 'sac-z'",
         ),
-        ("mixed.h5", ["--score", "reward", "--policies", "sac-a=0.5,random=0.4"], "policy shares sum to 0.9, not 1"),
+        ("mixed.h5", ["--score", "reward", "--policy-shares", "sac-a=0.5,random=0.4"], "policy shares sum to 0.9, not 1"),
         ("mixed.h5", ["--score", "advantage"], "need an oracle"),
         (
             "mixed.h5",

@@ -353,6 +353,6 @@ def evaluate_kl(
                 else:
                     raise PplkitError(
                         f"policy-regret needs KL(β ‖ π*), but policy {rollouts.policies[row].id!r} is {kind} (no density)",
-                        "label its segments with --score advantage, or leave it out with --policies",
+                        "label its segments with --score advantage, or leave it out with --policy-shares",
                     )
     return out

@@ -314,7 +314,7 @@ def make_policy_labels(
         raise PplkitError(
             f"--policy-labels {mode} needs recorded log-probs, but {int(missing.sum())} segment(s) of policy "
             f"{', '.join(map(repr, bad))} ({'/'.join(kinds)}) have none (NaN)",
-            "use --policy-labels pseudo for data without log-probs, or leave those policies out with --policies",
+            "use --policy-labels pseudo for data without log-probs, or leave those policies out with --policy-shares",
         )
     dist_mean = gather(rollouts.dist_mean, rows, np.float32)  # only the segments' rows of an on-disk array
     dist_log_std = gather(rollouts.dist_log_std, rows, np.float32)

@@ -374,7 +374,7 @@ def check_densities(rollouts: Any, segments: Segments) -> None:
         if p.kind not in ("sac", "gaussian-noise", "scripted", "random"):
             raise PplkitError(
                 f"policy-regret needs KL(β ‖ π*), but segments come from policy {p.id!r}, which is {p.kind} (no density)",
-                "label them with --score advantage, or leave that policy out with --policies",
+                "label them with --score advantage, or leave that policy out with --policy-shares",
             )
 
 

@@ -63,7 +63,7 @@ def count_windows(episode_length: np.ndarray, length: int) -> np.ndarray:
 
 
 def parse_policy_shares(text: str | None) -> dict[str, float] | None:
-    """Parse ``--policies ID=share,ID=share`` into ``{id: share}``; ``None``/empty → ``None``.
+    """Parse ``--policy-shares ID=share,ID=share`` into ``{id: share}``; ``None``/empty → ``None``.
 
     Shares must be positive numbers summing to 1 (within 1e-6); ids must not repeat.
     """
@@ -76,18 +76,18 @@ def parse_policy_shares(text: str | None) -> dict[str, float] | None:
             continue
         policy_id, sep, value = item.rpartition("=")
         if not sep or not policy_id.strip():
-            raise PplkitError(f"--policies item {item!r} is not ID=share", "write e.g. --policies sac-sr0.20=0.5,sac-sr0.50=0.5")
+            raise PplkitError(f"--policy-shares item {item!r} is not ID=share", "write e.g. --policy-shares sac-sr0.20=0.5,sac-sr0.50=0.5")
         policy_id = policy_id.strip()
         try:
             share = float(value)
         except ValueError as exc:
             raise PplkitError(
-                f"--policies share {value!r} of {policy_id!r} is not a number", "write shares as fractions, e.g. 0.5"
+                f"--policy-shares share {value!r} of {policy_id!r} is not a number", "write shares as fractions, e.g. 0.5"
             ) from exc
         if not np.isfinite(share) or share <= 0:
-            raise PplkitError(f"--policies share of {policy_id!r} is {value}", "shares must be positive fractions summing to 1")
+            raise PplkitError(f"--policy-shares share of {policy_id!r} is {value}", "shares must be positive fractions summing to 1")
         if policy_id in shares:
-            raise PplkitError(f"--policies names {policy_id!r} twice", "list each policy once")
+            raise PplkitError(f"--policy-shares names {policy_id!r} twice", "list each policy once")
         shares[policy_id] = share
     if not shares:
         return None
@@ -99,9 +99,9 @@ def check_shares(shares: Mapping[str, float]) -> None:
     """Raise unless the shares are positive and sum to 1 (within :data:`SHARE_TOLERANCE`)."""
     total = float(sum(shares.values()))
     if any(not np.isfinite(s) or s <= 0 for s in shares.values()):
-        raise PplkitError(f"policy shares {dict(shares)} must all be positive", "e.g. --policies a=0.5,b=0.5")
+        raise PplkitError(f"policy shares {dict(shares)} must all be positive", "e.g. --policy-shares a=0.5,b=0.5")
     if abs(total - 1.0) > SHARE_TOLERANCE:
-        raise PplkitError(f"policy shares sum to {total:g}, not 1", "make the --policies shares add up to 1, e.g. a=0.5,b=0.5")
+        raise PplkitError(f"policy shares sum to {total:g}, not 1", "make the --policy-shares shares add up to 1, e.g. a=0.5,b=0.5")
 
 
 def split_counts(total: int, shares: Mapping[str, float]) -> dict[str, int]:
@@ -170,7 +170,7 @@ def sample_segments(
         unknown = [p for p in shares if p not in policy_ids]
         if unknown:
             raise PplkitError(
-                f"--policies names {unknown[0]!r}, which is not in these rollouts",
+                f"--policy-shares names {unknown[0]!r}, which is not in these rollouts",
                 f"known policies: {', '.join(policy_ids)}",
             )
         counts = split_counts(n_segments, shares)
@@ -184,7 +184,7 @@ def sample_segments(
                 n_eps = int(mask.sum())
                 raise PplkitError(
                     f"policy {policy_id!r} has no episode of at least {length} steps ({n_eps} episode(s) recorded)",
-                    "record longer episodes for it, pass a shorter --segment-length, or leave it out of --policies",
+                    "record longer episodes for it, pass a shorter --segment-length, or leave it out of --policy-shares",
                 )
             if count > available:
                 raise PplkitError(
