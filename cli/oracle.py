@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shlex
 import time
 from pathlib import Path
 from typing import Any
@@ -13,8 +12,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from pplkit.cli.errors import on_interrupt
+from pplkit.cli.options import command_line, with_config_options
 from pplkit.cli.policies import POLICY_HELP, policy_keys
 from pplkit.errors import PplkitError
+from pplkit.oracle.train import TrainConfig
 
 console = Console()
 oracle_app = typer.Typer(
@@ -91,91 +92,16 @@ def _zoo_table(zoo: Any, title: str) -> Table:
     return t
 
 
-def _command_line(task: str | None, env: str | None, cli: dict[str, Any], config: Path | None, out: Path,
-                  resume: bool, force: bool) -> str:
-    """The command as typed (canonical order), stored in zoo.json for model cards."""
-    parts = ["pplkit", "oracle", "train"]
-    if task is not None:
-        parts += ["--task", task]
-    elif env is not None:
-        parts += ["--env", env]
-    for key, value in cli.items():
-        if key == "env" or value is None:
-            continue
-        flag = "--" + key.replace("_", "-")
-        if isinstance(value, bool):
-            parts.append(flag if value else {"save_buffer": "--no-save-buffer", "deterministic_eval": "--stochastic-eval",
-                                             "early_stop": "--no-early-stop", "fused_adam": "--loop-adam"}[key])
-        else:
-            parts += [flag, str(value)]
-    if config is not None:
-        parts += ["--config", str(config)]
-    parts += ["--out", str(out)] + (["--resume"] if resume else []) + (["--force"] if force else [])
-    return " ".join(shlex.quote(p) for p in parts)
-
-
 @oracle_app.command("train")
+@with_config_options(TrainConfig)
 def train(
     task: str | None = typer.Option(None, "--task", help="Meta-World v3 task, e.g. button-press-v3."),
     env: str | None = typer.Option(None, "--env", help="Gymnasium id with a Box action space, e.g. Pendulum-v1."),
-    steps: int | None = typer.Option(None, "--steps", help="Environment steps to train (on --resume: a new, larger total)."),
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: zoo.json, checkpoints/, evals.jsonl, run.json."),
-    seed: int | None = typer.Option(None, "--seed", help="Seed of SB3, the training env and the eval envs [0]."),
-    net: str | None = typer.Option(None, "--net", help="Hidden layer sizes of actor and critics [256,256]."),
-    lr: float | None = typer.Option(None, "--lr", help="Learning rate [3e-4, SB3 default]."),
-    batch_size: int | None = typer.Option(None, "--batch-size", help="Minibatch size [256]."),
-    buffer_size: int | None = typer.Option(None, "--buffer-size", help="Replay capacity (default min(1e6, steps), which never evicts)."),
-    learning_starts: int | None = typer.Option(None, "--learning-starts", help="Random-action steps before learning [100]."),
-    milestones: str | None = typer.Option(
-        None, "--milestones",
-        help="Thresholds to keep checkpoints at: success rates in (0,1] [0.2,0.5,1.0], or returns for envs "
-             "without success."),
-    eval_every: int | None = typer.Option(None, "--eval-every", help="Steps between evaluations [5000]."),
-    eval_episodes: int | None = typer.Option(None, "--eval-episodes", help="Episodes per evaluation [20]."),
-    confirm_episodes: int | None = typer.Option(
-        None, "--confirm-episodes", help="Episodes to confirm a milestone candidate and measure the oracle [100]."),
-    max_episode_steps: int | None = typer.Option(
-        None, "--max-episode-steps", help="Episode time limit (default the env's own; Meta-World 500)."),
-    checkpoint_every: int | None = typer.Option(None, "--checkpoint-every", help="Steps between resume checkpoints [10000]."),
-    save_buffer: bool | None = typer.Option(
-        None, "--save-buffer/--no-save-buffer", help="Save the replay buffer with resume checkpoints (default: save)."),
-    deterministic_eval: bool | None = typer.Option(
-        None, "--deterministic-eval/--stochastic-eval",
-        help="Evaluate tanh(mu) instead of the sampled policy (default: stochastic, as recorded)."),
-    threads: int | None = typer.Option(None, "--threads", help="Torch CPU threads for training (default 1, robust on a busy machine)."),
-    demos: str | None = typer.Option(
-        None, "--demos",
-        help="Demonstrations kept in the replay buffer: scripted[:N] (Meta-World's scripted expert, N episodes "
-             "[20]) or a rollouts .h5 file."),
-    demo_noise: str | None = typer.Option(
-        None, "--demo-noise", help="Action-noise σ of scripted demos; episodes split evenly over them [0,0.3]."),
-    demo_share: float | None = typer.Option(None, "--demo-share", help="Fraction of every minibatch drawn from the demos [0.5]."),
-    demo_bc: float | None = typer.Option(
-        None, "--demo-bc",
-        help="Weight of a behaviour-cloning actor step on the demos after each SAC step [0: plain SAC]."),
-    demo_bc_loss: str | None = typer.Option(
-        None, "--demo-bc-loss",
-        help="Cloning loss: mse (tanh mu, TD3+BC), nll (log-likelihood: also shrinks sigma where demos are "
-             "precise) or mse+nll [mse]."),
-    oracle_bar: float | None = typer.Option(None, "--oracle-bar", help="Confirmed success the oracle must reach [0.95]."),
-    milestone_tolerance: float | None = typer.Option(None, "--milestone-tolerance", help="A milestone is on target within ± this [0.1]."),
-    dense_every: int | None = typer.Option(
-        None, "--dense-every",
-        help="Steps between extra checkpoints, screened only where success jumps over a target [eval-every/2; 0 = "
-             "none]."),
-    early_stop: bool | None = typer.Option(
-        None, "--early-stop/--no-early-stop", help="Stop once a checkpoint confirms the oracle bar (default: stop)."),
-    fused_adam: bool | None = typer.Option(
-        None, "--fused-adam/--loop-adam",
-        help="torch's fused Adam kernel (≈ 3× faster optimizer steps; default: SB3's per-tensor loop)."),
-    target_entropy: float | None = typer.Option(
-        None, "--target-entropy",
-        help="SAC's entropy target (default SB3's −dim(A)); lower it for tasks that need precise sampled actions."),
-    min_steps: int | None = typer.Option(
-        None, "--min-steps", help="Steps to train before an early stop, so the oracle's critic matures [0]."),
     config: Path | None = typer.Option(None, "--config", help="TOML file whose keys mirror these options (command-line options win)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     force: bool = typer.Option(False, "--force", help="Start over in a non-empty --out folder."),
+    options: dict[str, Any] | None = None,
 ) -> None:
     """Train SB3 SAC (optionally with demonstrations); keep milestone checkpoints and the best oracle.
 
@@ -188,7 +114,7 @@ def train(
 
     Example: pplkit oracle train --task drawer-open-v3 --demos scripted:20 --steps 100000 --eval-every 1000 --out runs/drawer
     """
-    from pplkit.oracle.train import TrainConfig, load_config_file, normalize_options, train_oracle
+    from pplkit.oracle.train import load_config_file, normalize_options, train_oracle
 
     if task is not None and env is not None:
         raise PplkitError("both --task and --env given", "pass one of them")
@@ -197,19 +123,16 @@ def train(
 
         if describe_env(task).source != "metaworld":
             raise PplkitError(f"--task {task!r} is not a Meta-World v3 task", f"use --env {task} for Gymnasium ids")
-    options: dict[str, Any] = load_config_file(config) if config is not None else {}
-    cli = {"env": task if task is not None else env, "steps": steps, "seed": seed, "net": net, "lr": lr,
-           "batch_size": batch_size, "buffer_size": buffer_size, "learning_starts": learning_starts,
-           "milestones": milestones, "eval_every": eval_every, "eval_episodes": eval_episodes,
-           "confirm_episodes": confirm_episodes, "max_episode_steps": max_episode_steps,
-           "checkpoint_every": checkpoint_every, "save_buffer": save_buffer, "deterministic_eval": deterministic_eval,
-           "threads": threads, "demos": demos, "demo_noise": demo_noise, "demo_share": demo_share, "demo_bc": demo_bc,
-           "demo_bc_loss": demo_bc_loss,
-           "oracle_bar": oracle_bar, "milestone_tolerance": milestone_tolerance, "dense_every": dense_every,
-           "early_stop": early_stop, "min_steps": min_steps, "fused_adam": fused_adam,
-           "target_entropy": target_entropy}
-    options.update(normalize_options({k: v for k, v in cli.items() if v is not None}, where="the command line"))
-    command = _command_line(task, env, cli, config, out, resume, force)
+    given = dict(options or {})
+    merged: dict[str, Any] = load_config_file(config) if config is not None else {}
+    if task is not None or env is not None:
+        given["env"] = task if task is not None else env
+    merged.update(normalize_options(given, where="the command line"))
+    options = merged
+    where = ["--task", task] if task is not None else (["--env", env] if env is not None else [])
+    command = command_line(["pplkit", "oracle", "train"], TrainConfig, given, before=where,
+                           after=(["--config", str(config)] if config is not None else []) + ["--out", str(out)]
+                           + (["--resume"] if resume else []) + (["--force"] if force else []))
     if resume:
         extra = sorted(k for k in options if k != "steps")
         if extra:

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
-import difflib
 import io
 import json
 import platform
@@ -48,6 +47,7 @@ import torch
 from pplkit._version import __version__
 from pplkit.envs import EnvDescription, describe_env, has_success_signal, make_env
 from pplkit.errors import PplkitError
+from pplkit.options import check_options, option, options_from_mapping
 from pplkit.oracle.demos import (
     DEFAULT_DEMO_NOISE,
     DEFAULT_DEMO_SHARE,
@@ -75,7 +75,7 @@ DEFAULT_SUCCESS_MILESTONES = (0.2, 0.5, 1.0)
 SB3_DEFAULT_BUFFER = 1_000_000
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Options of ``pplkit oracle train`` (the TOML config file uses the same keys).
 
@@ -132,35 +132,61 @@ class TrainConfig:
             succeeded 0.95 with tanh μ(s) but 0.65 sampled at the default target.
     """
 
-    env: str
-    steps: int
-    seed: int = 0
-    net: tuple[int, ...] = (256, 256)
-    lr: float = 3e-4
-    batch_size: int = 256
-    buffer_size: int | None = None
-    learning_starts: int = 100
-    milestones: tuple[float, ...] | None = None
-    eval_every: int = 5_000
-    eval_episodes: int = 20
-    confirm_episodes: int = 100
-    max_episode_steps: int | None = None
-    checkpoint_every: int = 10_000
-    save_buffer: bool = True
-    deterministic_eval: bool = False
-    threads: int = 1
-    demos: str | None = None
-    demo_noise: tuple[float, ...] = DEFAULT_DEMO_NOISE
-    demo_share: float = DEFAULT_DEMO_SHARE
-    demo_bc: float = 0.0
-    demo_bc_loss: str = "mse"
-    oracle_bar: float = 0.95
-    milestone_tolerance: float = 0.1
-    dense_every: int | None = None
-    early_stop: bool = True
-    min_steps: int = 0
-    fused_adam: bool = False
-    target_entropy: float | None = None
+    env: str = option(help="Meta-World v3 task or Gymnasium id.", cli=False, aliases=("task",))
+    steps: int = option(help="Environment steps to train (on --resume: a new, larger total).", positive=True,
+                        hint="pass a number ≥ 1, e.g. --steps 100000")
+    seed: int = option(0, help="Seed of SB3, the training env and the eval envs [0].", low=0)
+    net: tuple[int, ...] = option((256, 256), help="Hidden layer sizes of actor and critics [256,256].", positive=True,
+                                  hint="write the layer sizes like 256,256")
+    lr: float = option(3e-4, help="Learning rate [3e-4, SB3 default].", positive=True, hint="SB3's default is 3e-4")
+    batch_size: int = option(256, help="Minibatch size [256].", positive=True)
+    buffer_size: int | None = option(None, help="Replay capacity (default min(1e6, steps), which never evicts).",
+                                     positive=True)
+    learning_starts: int = option(100, help="Random-action steps before learning [100].", low=0)
+    milestones: tuple[float, ...] | None = option(
+        None, help="Thresholds to keep checkpoints at: success rates in (0,1] [0.2,0.5,1.0], or returns for envs "
+                   "without success.")
+    eval_every: int = option(5_000, help="Steps between evaluations [5000].", positive=True)
+    eval_episodes: int = option(20, help="Episodes per evaluation [20].", positive=True)
+    confirm_episodes: int = option(
+        100, help="Episodes to confirm a milestone candidate and measure the oracle [100].", low=0)
+    max_episode_steps: int | None = option(
+        None, help="Episode time limit (default the env's own; Meta-World 500).", positive=True)
+    checkpoint_every: int = option(10_000, help="Steps between resume checkpoints [10000].", positive=True)
+    save_buffer: bool = option(True, help="Save the replay buffer with resume checkpoints (default: save).")
+    deterministic_eval: bool = option(
+        False, help="Evaluate tanh(mu) instead of the sampled policy (default: stochastic, as recorded).",
+        off_flag="--stochastic-eval")
+    threads: int = option(1, help="Torch CPU threads for training (default 1, robust on a busy machine).", positive=True)
+    demos: str | None = option(
+        None, help="Demonstrations kept in the replay buffer: scripted[:N] (Meta-World's scripted expert, N episodes "
+                   "[20]) or a rollouts .h5 file.")
+    demo_noise: tuple[float, ...] = option(
+        DEFAULT_DEMO_NOISE, help="Action-noise σ of scripted demos; episodes split evenly over them [0,0.3].", low=0,
+        hint="write the σ values like 0,0.3")
+    demo_share: float = option(DEFAULT_DEMO_SHARE, help="Fraction of every minibatch drawn from the demos [0.5].", low=0,
+                               high=1, high_open=True, hint="0.5 draws half of each batch from the demos")
+    demo_bc: float = option(0.0, help="Weight of a behaviour-cloning actor step on the demos after each SAC step "
+                                      "[0: plain SAC].", low=0, hint="0 is plain SAC")
+    demo_bc_loss: str = option(
+        "mse", help="Cloning loss: mse (tanh mu, TD3+BC), nll (log-likelihood: also shrinks sigma where demos are "
+                    "precise) or mse+nll [mse].", choices=DEMO_BC_LOSSES,
+        hint="mse clones tanh μ; nll the whole squashed Gaussian")
+    oracle_bar: float = option(0.95, help="Confirmed success the oracle must reach [0.95].", low=0, low_open=True, high=1,
+                               hint="the default is 0.95")
+    milestone_tolerance: float = option(0.1, help="A milestone is on target within ± this [0.1].", low=0, high=1,
+                                        high_open=True, hint="the default is 0.1")
+    dense_every: int | None = option(
+        None, help="Steps between extra checkpoints, screened only where success jumps over a target [eval-every/2; "
+                   "0 = none].", low=0, hint="0 turns dense checkpoints off")
+    early_stop: bool = option(True, help="Stop once a checkpoint confirms the oracle bar (default: stop).")
+    min_steps: int = option(0, help="Steps to train before an early stop, so the oracle's critic matures [0].", low=0,
+                            hint="0 allows an early stop at any step")
+    fused_adam: bool = option(
+        False, help="torch's fused Adam kernel (≈ 3× faster optimizer steps; default: SB3's per-tensor loop).",
+        off_flag="--loop-adam")
+    target_entropy: float | None = option(
+        None, help="SAC's entropy target (default SB3's −dim(A)); lower it for tasks that need precise sampled actions.")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON form (tuples as lists)."""
@@ -190,67 +216,9 @@ class TrainConfig:
         return self.buffer_size if self.buffer_size is not None else min(SB3_DEFAULT_BUFFER, self.steps)
 
 
-_FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
-
-
-def _parse_net(value: Any) -> tuple[int, ...]:
-    try:
-        if isinstance(value, str):
-            sizes = tuple(int(v) for v in value.split(",") if v.strip())
-        else:
-            sizes = tuple(int(v) for v in value)
-    except (TypeError, ValueError) as exc:
-        raise PplkitError(f"net {value!r} is not a list of layer sizes", "write it like 256,256") from exc
-    if not sizes or any(s <= 0 for s in sizes):
-        raise PplkitError(f"net {value!r} must list positive layer sizes", "write it like 256,256")
-    return sizes
-
-
-def _number(value: Any) -> float:
-    """A float from a number or a numeric string (never from a bool)."""
-    if isinstance(value, bool):
-        raise TypeError("expected a number")
-    return float(value)
-
-
 def normalize_options(data: dict[str, Any], where: str = "config") -> dict[str, Any]:
-    """Check keys and types of an options dict; returns TrainConfig keyword arguments."""
-    out: dict[str, Any] = {}
-    for raw_key, value in data.items():
-        key = raw_key.replace("-", "_")
-        if key == "task":
-            key = "env"
-        if key not in _FIELDS:
-            close = difflib.get_close_matches(key, list(_FIELDS) + ["task"], n=1)
-            hint = (
-                f"did you mean {close[0].replace('_', '-')!r}?"
-                if close
-                else f"known keys: {', '.join(k.replace('_', '-') for k in _FIELDS)}"
-            )
-            raise PplkitError(f"unknown option {raw_key!r} in {where}", hint)
-        if value is None:
-            continue
-        try:
-            if key == "net":
-                value = _parse_net(value)
-            elif key in ("milestones", "demo_noise"):
-                value = tuple(_number(v) for v in (value.split(",") if isinstance(value, str) else value))
-            elif key in ("env", "demos", "demo_bc_loss"):
-                if not isinstance(value, str):
-                    raise TypeError("expected a string")
-            elif key in ("lr", "demo_share", "demo_bc", "oracle_bar", "milestone_tolerance", "target_entropy"):
-                value = _number(value)
-            elif key in ("save_buffer", "deterministic_eval", "early_stop", "fused_adam"):
-                if not isinstance(value, bool):
-                    raise TypeError("expected true or false")
-            else:
-                if isinstance(value, (bool, str)) or float(value) != int(value):
-                    raise TypeError("expected an integer")
-                value = int(value)
-        except (TypeError, ValueError) as exc:
-            raise PplkitError(f"option {raw_key!r} in {where} has a bad value {value!r} ({exc})", "see pplkit oracle train --help") from exc
-        out[key] = value
-    return out
+    """Checked ``TrainConfig`` keyword arguments of an options mapping (:func:`pplkit.options.options_from_mapping`)."""
+    return options_from_mapping(TrainConfig, data, where, help_hint="see pplkit oracle train --help")
 
 
 def load_config_file(path: Path) -> dict[str, Any]:
@@ -269,37 +237,10 @@ def load_config_file(path: Path) -> dict[str, Any]:
 
 def validate_config(config: TrainConfig) -> tuple[EnvDescription, tuple[float, ...]]:
     """Check a config; returns the env description and the milestones. Raises PplkitError."""
+    check_options(config)  # types are the caller's; ranges and choices as declared on TrainConfig
     desc = config.description()
-    positive = {"steps": config.steps, "batch_size": config.batch_size, "eval_every": config.eval_every, "threads": config.threads,
-                "eval_episodes": config.eval_episodes, "checkpoint_every": config.checkpoint_every}
-    for name, value in positive.items():
-        if value <= 0:
-            raise PplkitError(f"{name.replace('_', '-')} must be positive, got {value}", "pass a number ≥ 1")
-    if config.learning_starts < 0 or config.confirm_episodes < 0:
-        raise PplkitError("learning-starts and confirm-episodes must be ≥ 0", "pass 0 or more")
-    if config.buffer_size is not None and config.buffer_size <= 0:
-        raise PplkitError(f"buffer-size must be positive, got {config.buffer_size}", "pass a number ≥ 1")
-    if not config.lr > 0:
-        raise PplkitError(f"lr must be positive, got {config.lr}", "SB3's default is 3e-4")
-    if not 0.0 <= config.demo_share < 1.0:
-        raise PplkitError(f"demo-share must be in [0, 1), got {config.demo_share}", "0.5 draws half of each batch from the demos")
-    if not config.demo_bc >= 0.0 or config.demo_bc == float("inf"):
-        raise PplkitError(f"demo-bc must be a weight ≥ 0, got {config.demo_bc}", "0 is plain SAC")
-    if config.demo_bc_loss not in DEMO_BC_LOSSES:
-        raise PplkitError(f"demo-bc-loss must be one of {', '.join(DEMO_BC_LOSSES)}, got {config.demo_bc_loss!r}",
-                          "mse clones tanh μ; nll the whole squashed Gaussian")
     if config.demo_bc > 0 and config.demos is None:
         raise PplkitError("demo-bc needs demonstrations", "pass --demos scripted:N (or a rollouts file)")
-    if not config.demo_noise or any(not (s >= 0.0 and s < float("inf")) for s in config.demo_noise):
-        raise PplkitError(f"demo-noise must list σ ≥ 0 values, got {list(config.demo_noise)}", "write it like 0,0.3")
-    if not 0.0 < config.oracle_bar <= 1.0:
-        raise PplkitError(f"oracle-bar must be in (0, 1], got {config.oracle_bar}", "the default is 0.95")
-    if not 0.0 <= config.milestone_tolerance < 1.0:
-        raise PplkitError(f"milestone-tolerance must be in [0, 1), got {config.milestone_tolerance}", "the default is 0.1")
-    if config.min_steps < 0:
-        raise PplkitError(f"min-steps must be ≥ 0, got {config.min_steps}", "0 allows an early stop at any step")
-    if config.dense_every is not None and config.dense_every < 0:
-        raise PplkitError(f"dense-every must be ≥ 0, got {config.dense_every}", "0 turns dense checkpoints off")
     if config.demos is not None:
         source = parse_demos(config.demos)
         if source.kind == "scripted":

@@ -1,0 +1,94 @@
+"""Command-line options generated from a stage's option schema (:mod:`pplkit.options`).
+
+:func:`with_config_options` adds one ``--flag`` per declared field of a config dataclass to
+a Typer command, with the field's help text; every generated option defaults to ``None``
+(not given), so a command can layer the command line over a config file or a stored run.
+The command receives the given values as one dict, checked by the same
+:func:`pplkit.options.options_from_mapping` a recipe goes through. :func:`command_line`
+writes the canonical command line back from such a dict (for provenance).
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import shlex
+from collections.abc import Callable
+from typing import Any
+
+import typer
+
+from pplkit.options import OptionField, option_fields
+
+
+def _cli_type(field: OptionField) -> Any:
+    """What Typer parses the option as: lists come in as one comma string, checked by the schema."""
+    if field.kind is tuple:
+        return str | None
+    return field.kind | None
+
+
+def _flags(field: OptionField) -> tuple[str, ...]:
+    flag = field.info.flags(field.name)
+    if field.kind is bool:
+        off = field.info.off_flag or "--no-" + flag.removeprefix("--")
+        return (f"{flag}/{off}",)
+    return (flag,)
+
+
+
+
+def with_config_options(cls: type, *, values: str = "options") -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Decorate a Typer command so that it also takes every CLI option of ``cls``.
+
+    The command's own parameters stay first (in their order); the generated ones follow in
+    field order. The command is called with ``values`` = ``{name: value}`` of the generated
+    options that were given (``None`` = not given), unchecked: pass them through
+    :func:`pplkit.options.options_from_mapping`.
+    """
+    fields = [f for f in option_fields(cls) if f.info.cli]
+
+    def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
+        own = [p for p in inspect.signature(fn, eval_str=True).parameters.values() if p.name != values]
+        names = {p.name for p in own}
+        clash = [f.name for f in fields if f.name in names]
+        if clash:
+            raise TypeError(f"{fn.__name__} declares {clash} itself and through {cls.__name__}")
+        generated = [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=_cli_type(f),
+                                       default=typer.Option(None, *_flags(f), help=f.info.help, show_default=False))
+                     for f in fields]
+        own = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own]
+
+        @functools.wraps(fn)
+        def command(**kwargs: Any) -> Any:
+            given = {f.name: kwargs.pop(f.name) for f in fields}
+            return fn(**kwargs, **{values: {k: v for k, v in given.items() if v is not None}})
+
+        params = own + generated
+        command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+        command.__annotations__ = {p.name: p.annotation for p in params}
+        del command.__wrapped__  # Typer must read the new signature, not fn's
+        return command
+
+    return wrap
+
+
+def command_line(prefix: list[str], cls: type, given: dict[str, Any], *, before: list[str] = (), after: list[str] = ()) -> str:  # type: ignore[assignment]
+    """The command as typed, in canonical order: ``prefix``, ``before``, the given options of ``cls``, ``after``."""
+    parts = [*prefix, *before]
+    for field in option_fields(cls):
+        if not field.info.cli or given.get(field.name) is None:
+            continue
+        value = given[field.name]
+        flag, *_ = _flags(field)
+        if field.kind is bool:
+            on, _, off = flag.partition("/")
+            parts.append(on if value else off)
+        else:
+            parts += [flag, ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value)
+                      if isinstance(value, (tuple, list)) else str(value)]
+    parts += list(after)
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+__all__ = ["command_line", "with_config_options"]

@@ -1,0 +1,107 @@
+"""pplkit.options: one schema per stage; the CLI and recipes convert and refuse values the same way."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+from typer.testing import CliRunner
+
+from pplkit.cli.app import app
+from pplkit.cli.options import command_line
+from pplkit.errors import PplkitError
+from pplkit.options import check_options, option, option_fields, options_from_mapping
+from pplkit.oracle.train import TrainConfig
+from tests.test_cli_help import command_tree
+
+runner = CliRunner()
+
+
+@dataclasses.dataclass(frozen=True)
+class Toy:
+    name: str = option(help="A name.", aliases=("title",))
+    count: int = option(3, help="How many.", positive=True, hint="pass 1 or more")
+    share: float = option(0.5, help="A fraction.", low=0, high=1, high_open=True)
+    sizes: tuple[int, ...] = option((8, 8), help="Sizes.", positive=True)
+    mode: str = option("a", help="Mode.", choices=("a", "b"))
+    cap: int | None = option(None, help="Optional cap.", low=0)
+    fast: bool = option(False, help="Go fast.", off_flag="--slow")
+
+
+def test_values_are_converted_by_the_field_type():
+    got = options_from_mapping(Toy, {"title": "x", "count": "7", "share": 0, "sizes": "4, 5", "cap": 2.0, "fast": True})
+    assert got == {"name": "x", "count": 7, "share": 0.0, "sizes": (4, 5), "cap": 2, "fast": True}
+    assert options_from_mapping(Toy, {"sizes": [1, 2, 3], "cap": None}) == {"sizes": (1, 2, 3)}
+    assert Toy(**options_from_mapping(Toy, {"name": "y"})) == Toy(name="y")
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"count": 0}, "count must be positive, got 0 (here) — pass 1 or more"),
+    ({"count": 2.5}, "count has a bad value 2.5 (2.5 is not an integer) (here)"),
+    ({"count": True}, "count has a bad value True (expected an integer, not true/false) (here)"),
+    ({"count": "ten"}, "count has a bad value 'ten' ('ten' is not an integer) (here)"),
+    ({"share": 1.0}, "share must be in [0, 1), got 1 (here)"),
+    ({"share": float("nan")}, "share must be a finite number, got nan (here)"),
+    ({"sizes": "4,0"}, "sizes must be positive, got 0 (here)"),
+    ({"sizes": []}, "sizes has a bad value [] (expected at least one value) (here)"),
+    ({"mode": "c"}, "mode must be one of a, b, got 'c' (here)"),
+    ({"cap": -1}, "cap must be ≥ 0, got -1 (here)"),
+    ({"fast": "yes"}, "fast has a bad value 'yes' (expected true or false) (here)"),
+    ({"name": 3}, "name has a bad value 3 (expected a string) (here)"),
+    ({"cuont": 3}, "unknown option 'cuont' in here — did you mean 'count'?"),
+])
+def test_bad_values_are_refused_with_one_message(data, message):
+    with pytest.raises(PplkitError) as info:
+        options_from_mapping(Toy, data, "here")
+    assert str(info.value).startswith(message), str(info.value)
+
+
+def test_a_config_built_directly_is_checked_the_same_way():
+    check_options(Toy(name="x"))
+    with pytest.raises(PplkitError, match="count must be positive, got -2"):
+        check_options(Toy(name="x", count=-2))
+    with pytest.raises(PplkitError, match=r"mode must be one of a, b, got 'z'"):
+        check_options(Toy(name="x", mode="z"))
+
+
+def test_oracle_train_has_one_flag_per_declared_option():
+    flags = set(command_tree()["oracle train"])
+    declared = [f for f in option_fields(TrainConfig) if f.info.cli]
+    assert len(declared) == len(dataclasses.fields(TrainConfig)) - 1  # all but env (--task / --env)
+    for field in declared:
+        assert field.info.flags(field.name) in flags, field.name
+    import typer
+
+    train = typer.main.get_command(app).commands["oracle"].commands["train"]
+    off = {o for p in train.params for o in getattr(p, "secondary_opts", [])}
+    assert off == {"--no-save-buffer", "--stochastic-eval", "--loop-adam", "--no-early-stop"}
+
+
+def test_command_line_and_recipe_refuse_a_value_the_same_way(tmp_path):
+    """`--demo-share 1.5` and `demo_share = 1.5` in a recipe's [oracle]: the same words."""
+    result = runner.invoke(app, ["oracle", "train", "--env", "Pendulum-v1", "--steps", "100", "--demo-share", "1.5",
+                                 "--out", str(tmp_path / "run")])
+    assert result.exit_code == 2
+    cli_error = result.output.strip().splitlines()[0]
+    assert cli_error.startswith("error: demo-share must be in [0, 1), got 1.5 (the command line)")
+    recipe = tmp_path / "r.toml"
+    recipe.write_text('[recipe]\nname = "r"\nenv = "Pendulum-v1"\n[oracle]\nsteps = 100\ndemo_share = 1.5\n'
+                      '[record]\npolicies = ["oracle"]\nepisodes = 1\n[label]\nscores = ["reward"]\nsegments = 4\n'
+                      'segment_length = 5\n')
+    result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2
+    recipe_error = result.output.strip().splitlines()[0]
+    assert recipe_error.startswith("error: demo-share must be in [0, 1), got 1.5 ([oracle] of ")
+    assert not (tmp_path / "run").exists() and not (tmp_path / "out").exists()
+    # a string where an integer belongs is a user error in a recipe too, not an internal one
+    recipe.write_text(recipe.read_text().replace("steps = 100", 'steps = "many"').replace("demo_share = 1.5\n", ""))
+    result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2 and "steps has a bad value 'many'" in result.output
+
+
+def test_the_stored_command_line_is_canonical():
+    given = {"steps": 1000, "net": "64,64", "save_buffer": False, "deterministic_eval": True, "lr": 0.001}
+    text = command_line(["pplkit", "oracle", "train"], TrainConfig, given, before=["--env", "Pendulum-v1"],
+                        after=["--out", "runs/x"])
+    assert text == ("pplkit oracle train --env Pendulum-v1 --steps 1000 --net 64,64 --lr 0.001 --no-save-buffer "
+                    "--deterministic-eval --out runs/x")
