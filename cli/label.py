@@ -9,10 +9,11 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from pplkit.cli.options import with_config_options
 from pplkit.errors import PplkitError
 from pplkit.label.analysis import analyze_labels, plot_labels
 from pplkit.label.labeller import LabelConfig, label_rollouts, load_label_oracle
-from pplkit.label.segments import parse_policy_shares
+from pplkit.options import options_from_mapping
 from pplkit.storage.atomic import check_output_folder
 from pplkit.storage.labels import read_labels
 
@@ -20,55 +21,14 @@ console = Console(stderr=True)
 out_console = Console()
 
 
-def _compression(value: str) -> str | None:
-    value = value.strip().lower()
-    return None if value in ("", "none") else value
-
-
+@with_config_options(LabelConfig)
 def label(
     rollouts: Path = typer.Argument(..., help="Rollouts file written by pplkit record."),
     out: Path = typer.Option(..., "--out", "-o", help="Labels file to write (atomically)."),
     oracle: str | None = typer.Option(
         None, "--oracle", help="Oracle: a zoo folder, its zoo.json, or a SAC checkpoint zip. Not needed for --score reward."),
     oracle_policy: str = typer.Option("oracle", "--oracle-policy", help="Zoo entry to use as the oracle (id or alias)."),
-    score: list[str] = typer.Option(
-        ["advantage"], "--score",
-        help="Score model(s): reward, advantage, advantage-td, policy-regret. Repeat or comma-separate."),
-    label_score: str | None = typer.Option(None, "--label-score", help="Score model the labels use (default: the first --score)."),
-    gamma: float = typer.Option(0.99, "--gamma", help="Discount γ of the scores."),
-    value_samples: int = typer.Option(64, "--value-samples", help="N actions sampled from the oracle per state for V."),
-    q_reduce: str = typer.Option("mean", "--q-reduce", help="Twin critics: mean or min."),
-    label_model: str = typer.Option("deterministic", "--label", help="Label model: deterministic or bradley-terry."),
-    temperature: float | None = typer.Option(
-        None, "--temperature",
-        help="τ of Bradley-Terry: P(a≻b) = sigmoid((S_a − S_b)/τ); larger = noisier (default 1)."),
-    beta: float | None = typer.Option(
-        None, "--beta",
-        help="B-Pref's rationality β instead of τ: P(a≻b) = sigmoid(β (S_a − S_b)); larger = sharper."),
-    bt_flip_rate: float | None = typer.Option(
-        None, "--bt-flip-rate",
-        help="Scale-free Bradley-Terry: τ solved so that the mean sigmoid(−|S_a − S_b|/τ) of the labelled "
-             "pairs is this (0 < q < 0.5)."),
-    tie_threshold: float = typer.Option(0.0, "--tie-threshold", help="|S_a − S_b| ≤ this → tie (0.5); B-Pref's equal threshold."),
-    mistake_rate: float = typer.Option(0.0, "--mistake-rate", help="B-Pref ε: flip each label with this probability."),
-    skip_threshold: float | None = typer.Option(None, "--skip-threshold", help="B-Pref skip: drop pairs whose two scores are both ≤ this."),
-    myopic_gamma: float | None = typer.Option(None, "--myopic-gamma", help="B-Pref myopic teacher: weight step t by γ_m^(L−1−t)."),
-    segments: int = typer.Option(20000, "--segments", help="Number of segments K."),
-    segment_length: int = typer.Option(64, "--segment-length", help="Steps per segment L."),
-    pairing: str = typer.Option("sparse", "--pairing", help="dense (all K(K−1)/2 pairs) or sparse (K/2 disjoint pairs)."),
-    policies: str | None = typer.Option(
-        None, "--policy-shares", help="Heterogeneous mix: the share of segments from each policy, ID=share,ID=share (sum 1)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of every random draw."),
-    policy_labels: str | None = typer.Option(None, "--policy-labels", help="Attach policy labels: true, pseudo or noisy."),
-    policy_label_noise: float | None = typer.Option(
-        None, "--policy-label-noise", help="σ of the Gaussian noise on log-probs (--policy-labels noisy)."),
-    batch_size: int = typer.Option(65536, "--batch-size", help="(state, action) pairs per critic forward pass."),
-    compression: str = typer.Option("none", "--compression", help="HDF5 compression: none, gzip or lzf."),
-    truncation_tail: str = typer.Option(
-        "bootstrap", "--truncation-tail",
-        help="policy-regret's KL after a time limit: bootstrap (mean KL of the episode's last steps / (1 − "
-             "γ)) or zero (dropped)."),
-    tail_window: int | None = typer.Option(None, "--tail-window", help="Steps the bootstrap tail averages (default round(1/(1 − γ)))."),
+    options: dict | None = None,
 ) -> None:
     """Sample segments and pairs from rollouts and label them with regret scores of an oracle.
 
@@ -76,15 +36,7 @@ def label(
 
     Example: pplkit label rollouts.h5 --oracle zoo/ --label bradley-terry --bt-flip-rate 0.1 --out labels.h5
     """
-    config = LabelConfig(
-        scores=tuple(score), label_score=label_score, gamma=gamma, value_samples=value_samples, q_reduce=q_reduce,
-        label=label_model, temperature=temperature, beta=beta, bt_flip_rate=bt_flip_rate, tie_threshold=tie_threshold,
-        mistake_rate=mistake_rate,
-        skip_threshold=skip_threshold, myopic_gamma=myopic_gamma, segments=segments, segment_length=segment_length,
-        pairing=pairing, policies=parse_policy_shares(policies), seed=seed, policy_labels=policy_labels,
-        policy_label_noise=policy_label_noise, batch_size=batch_size, compression=_compression(compression),
-        truncation_tail=truncation_tail, tail_window=tail_window,
-    )
+    config = LabelConfig(**options_from_mapping(LabelConfig, options or {}, "the command line", flags=True))
     config.check()
     loaded = load_label_oracle(config, oracle, oracle_policy)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),

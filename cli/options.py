@@ -10,6 +10,7 @@ writes the canonical command line back from such a dict (for provenance).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import inspect
 import shlex
@@ -22,10 +23,23 @@ from pplkit.options import OptionField, option_fields
 
 
 def _cli_type(field: OptionField) -> Any:
-    """What Typer parses the option as: lists come in as one comma string, checked by the schema."""
+    """What Typer parses the option as: a list is the flag repeated (each may be a comma list), a
+    table one text; the schema converts and checks them."""
     if field.kind is tuple:
+        return list[str] | None
+    if field.kind is dict:
         return str | None
     return field.kind | None
+
+
+def _help(field: OptionField) -> str:
+    """The field's help, with its default unless the text already says it (``[…]``)."""
+    text = field.info.help
+    default = field.default
+    if "[" in text or default is None or default is dataclasses.MISSING or field.kind is bool:
+        return text
+    shown = ",".join(str(v) for v in default) if isinstance(default, tuple) else str(default)
+    return f"{text} [{shown}]"
 
 
 def _flags(field: OptionField) -> tuple[str, ...]:
@@ -55,13 +69,16 @@ def with_config_options(cls: type, *, values: str = "options") -> Callable[[Call
         if clash:
             raise TypeError(f"{fn.__name__} declares {clash} itself and through {cls.__name__}")
         generated = [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=_cli_type(f),
-                                       default=typer.Option(None, *_flags(f), help=f.info.help, show_default=False))
+                                       default=typer.Option(None, *_flags(f), help=_help(f), show_default=False))
                      for f in fields]
         own = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own]
 
         @functools.wraps(fn)
         def command(**kwargs: Any) -> Any:
             given = {f.name: kwargs.pop(f.name) for f in fields}
+            for f in fields:  # a repeated list flag: one comma list, as a recipe may write it
+                if f.kind is tuple and given[f.name] is not None:
+                    given[f.name] = ",".join(given[f.name]) if given[f.name] else None
             return fn(**kwargs, **{values: {k: v for k, v in given.items() if v is not None}})
 
         params = own + generated

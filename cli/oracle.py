@@ -127,7 +127,7 @@ def train(
     merged: dict[str, Any] = load_config_file(config) if config is not None else {}
     if task is not None or env is not None:
         given["env"] = task if task is not None else env
-    merged.update(normalize_options(given, where="the command line"))
+    merged.update(normalize_options(given, where="the command line", flags=True))
     options = merged
     where = ["--task", task] if task is not None else (["--env", env] if env is not None else [])
     command = command_line(["pplkit", "oracle", "train"], TrainConfig, given, before=where,

@@ -22,7 +22,7 @@ import dataclasses
 import difflib
 import math
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from pplkit.errors import PplkitError
@@ -45,6 +45,7 @@ class OptionInfo:
     hint: str = ""
     cli: bool = True
     aliases: tuple[str, ...] = ()
+    parse: Callable[[Any], Any] | None = None
 
     def flags(self, name: str) -> str:
         """The click declaration of the flag: ``--name`` or, for a bool, ``--name/--no-name``."""
@@ -81,7 +82,7 @@ def _range_text(info: OptionInfo) -> str:
 def option(default: Any = dataclasses.MISSING, *, help: str, flag: str | None = None, off_flag: str | None = None,
            low: float | None = None, low_open: bool = False, high: float | None = None, high_open: bool = False,
            positive: bool = False, choices: tuple[str, ...] | None = None, hint: str = "", cli: bool = True,
-           aliases: tuple[str, ...] = ()) -> Any:
+           aliases: tuple[str, ...] = (), parse: Callable[[Any], Any] | None = None) -> Any:
     """A config field with its option schema.
 
     Args:
@@ -94,11 +95,13 @@ def option(default: Any = dataclasses.MISSING, *, help: str, flag: str | None = 
         hint: what to do about a bad value (the error's second half).
         cli: whether the command line has it (some options live only in config files).
         aliases: other keys a mapping may use for it (``task`` for ``env``).
+        parse: converts a value where the field's type alone does not say how (a table of
+            policy shares from ``ID=share,…`` or a mapping); may raise :class:`PplkitError`.
     """
     if positive:
         low, low_open = 0, True
     info = OptionInfo(help=help, flag=flag, off_flag=off_flag, low=low, low_open=low_open, high=high, high_open=high_open,
-                      choices=choices, hint=hint, cli=cli, aliases=aliases)
+                      choices=choices, hint=hint, cli=cli, aliases=aliases, parse=parse)
     if default is dataclasses.MISSING:
         return dataclasses.field(metadata={_KEY: info})
     if isinstance(default, (list, dict, set)):
@@ -152,63 +155,93 @@ def _unpack(hint: Any) -> tuple[type, bool, type | None]:
     origin = typing.get_origin(hint)
     if origin is tuple:
         return tuple, optional, args[0]
+    if origin is dict:
+        return dict, optional, None
     return hint, optional, None
 
 
+_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+
+
 def _convert(field: OptionField, value: Any) -> Any:
-    """``value`` as the field's type; raises ``TypeError``/``ValueError`` saying what was expected."""
-    if value is None:
-        if field.optional:
-            return None
-        raise TypeError("a value is required")
+    """``value`` as the field's type; raises ``ValueError`` saying what was expected (``is not …``).
+
+    Scalars must already have their type (a TOML file types its values; Typer parses the
+    command line's); only a list may come as one comma string (``--net 256,256``), whose
+    items are then parsed.
+    """
+    if field.info.parse is not None:
+        return field.info.parse(value)
     if field.kind is tuple:
-        items = value.split(",") if isinstance(value, str) else value
-        if not isinstance(items, (list, tuple)):
-            raise TypeError(f"expected a list of {field.item.__name__}s")  # type: ignore[union-attr]
-        out = tuple(_scalar(field.item, v) for v in items if not (isinstance(v, str) and not v.strip()))  # type: ignore[arg-type]
+        what = f"a list of {_WORDS[field.item].removeprefix('an ').removeprefix('a ')}s"  # type: ignore[index]
+        if isinstance(value, str):
+            items: Any = [v.strip() for v in value.split(",") if v.strip()]
+            parse = True
+        elif isinstance(value, (list, tuple)):
+            items, parse = value, False
+        else:
+            raise ValueError(f"is not {what}")
+        try:
+            out = tuple(_scalar(field.item, v, parse=parse) for v in items)  # type: ignore[arg-type]
+        except ValueError:
+            raise ValueError(f"is not {what}") from None
         if not out:
-            raise ValueError("expected at least one value")
+            raise ValueError(f"is not {what} (it is empty)")
         return out
     return _scalar(field.kind, value)
 
 
-def _scalar(kind: type, value: Any) -> Any:
-    if kind is bool:
-        if not isinstance(value, bool):
-            raise TypeError("expected true or false")
-        return value
+def _scalar(kind: type, value: Any, parse: bool = False) -> Any:
+    """``value`` as ``kind``; ``parse``: it may be the text of one (an item of a comma list)."""
+    if kind not in _WORDS:
+        raise TypeError(f"unsupported option type {kind}")
+    fail = ValueError(f"is not {_WORDS[kind]}")
     if kind is str:
         if not isinstance(value, str):
-            raise TypeError("expected a string")
+            raise fail
+        return value
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise fail
         return value
     if isinstance(value, bool):
-        raise TypeError(f"expected {'an integer' if kind is int else 'a number'}, not true/false")
-    if kind not in (int, float):
-        raise TypeError(f"unsupported option type {kind}")
-    what = "an integer" if kind is int else "a number"
-    try:
-        number = float(value.strip()) if isinstance(value, str) else float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{value!r} is not {what}") from None
+        raise fail
+    if isinstance(value, str):
+        if not parse:
+            raise fail
+        try:
+            value = float(value)
+        except ValueError:
+            raise fail from None
+    if not isinstance(value, (int, float)):
+        raise fail
     if kind is float:
-        return number
-    if not number.is_integer():
-        raise ValueError(f"{value!r} is not {what}")
-    return int(number)
+        return float(value)
+    if isinstance(value, float) and not value.is_integer():
+        raise fail
+    return int(value)
 
 
-def _refuse(field: OptionField, why: str, where: str) -> PplkitError:
-    """``<key> must be …, got …`` or ``<key> has a bad value …``, then where it came from."""
+def _refuse(field: OptionField, why: str, where: str, shown: Any = dataclasses.MISSING, name: str = "") -> PplkitError:
+    """``<name> must be …, got …`` or ``<name> = <value> is not …``, then where it came from.
+
+    ``name`` is the option as the user wrote it (a recipe's key, a command's flag).
+    """
     at = f" ({where})" if where else ""
     hint = field.info.hint or (f"use one of {', '.join(field.info.choices)}" if field.info.choices else field.info.help)
-    return PplkitError(f"{field.key} {why}{at}", hint)
+    name = name or field.key
+    subject = name if shown is dataclasses.MISSING else f"{name} = {shown!r}"
+    return PplkitError(f"{subject} {why}{at}", hint)
 
 
-def options_from_mapping(cls: type, data: Mapping[str, Any], where: str = "", *, help_hint: str = "") -> dict[str, Any]:
+def options_from_mapping(cls: type, data: Mapping[str, Any], where: str = "", *, help_hint: str = "",
+                         flags: bool = False) -> dict[str, Any]:
     """Checked keyword arguments of ``cls`` from ``data`` (keys with ``-`` or ``_``; ``None`` values skipped).
 
     Raises :class:`PplkitError` on an unknown key (with the closest known one), a value of the
-    wrong type, or a value out of range; ``where`` names the source in the message.
+    wrong type, or a value out of range; ``where`` names the source in the message, which
+    names the option by its key as written, or with ``flags`` (the parsed command line) by
+    its flag.
     """
     fields = {f.name: f for f in option_fields(cls)}
     aliases = {a: f.name for f in fields.values() for a in f.info.aliases}
@@ -225,13 +258,16 @@ def options_from_mapping(cls: type, data: Mapping[str, Any], where: str = "", *,
         if value is None:
             continue
         field = fields[key]
+        name = field.info.flags(field.name) if flags else raw_key
         try:
             converted = _convert(field, value)
-        except (TypeError, ValueError) as exc:
-            raise _refuse(field, f"has a bad value {value!r} ({exc})", where) from exc
+        except ValueError as exc:
+            raise _refuse(field, str(exc), where, shown=value, name=name) from exc
+        except PplkitError as exc:  # a field's own parser: say which option and where
+            raise PplkitError(f"{name}: {exc.what}" + (f" ({where})" if where else ""), exc.hint) from exc
         why = field.info.problem(converted)
         if why is not None:
-            raise _refuse(field, why, where)
+            raise _refuse(field, why, where, name=name)
         out[key] = converted
     return out
 
@@ -242,6 +278,8 @@ def check_options(config: Any) -> None:
         value = getattr(config, field.name)
         if value is None and not field.optional:
             raise _refuse(field, "needs a value", "")
+        if value is None:
+            continue
         why = field.info.problem(value)
         if why is not None:
             raise _refuse(field, why, "")

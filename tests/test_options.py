@@ -29,7 +29,7 @@ class Toy:
 
 
 def test_values_are_converted_by_the_field_type():
-    got = options_from_mapping(Toy, {"title": "x", "count": "7", "share": 0, "sizes": "4, 5", "cap": 2.0, "fast": True})
+    got = options_from_mapping(Toy, {"title": "x", "count": 7, "share": 0, "sizes": "4, 5", "cap": 2.0, "fast": True})
     assert got == {"name": "x", "count": 7, "share": 0.0, "sizes": (4, 5), "cap": 2, "fast": True}
     assert options_from_mapping(Toy, {"sizes": [1, 2, 3], "cap": None}) == {"sizes": (1, 2, 3)}
     assert Toy(**options_from_mapping(Toy, {"name": "y"})) == Toy(name="y")
@@ -37,17 +37,18 @@ def test_values_are_converted_by_the_field_type():
 
 @pytest.mark.parametrize("data, message", [
     ({"count": 0}, "count must be positive, got 0 (here) — pass 1 or more"),
-    ({"count": 2.5}, "count has a bad value 2.5 (2.5 is not an integer) (here)"),
-    ({"count": True}, "count has a bad value True (expected an integer, not true/false) (here)"),
-    ({"count": "ten"}, "count has a bad value 'ten' ('ten' is not an integer) (here)"),
+    ({"count": 2.5}, "count = 2.5 is not an integer (here)"),
+    ({"count": True}, "count = True is not an integer (here)"),
+    ({"count": "7"}, "count = '7' is not an integer (here)"),  # a file types its values; only lists come as text
+    ({"sizes": "4,x"}, "sizes = '4,x' is not a list of integers (here)"),
     ({"share": 1.0}, "share must be in [0, 1), got 1 (here)"),
     ({"share": float("nan")}, "share must be a finite number, got nan (here)"),
     ({"sizes": "4,0"}, "sizes must be positive, got 0 (here)"),
-    ({"sizes": []}, "sizes has a bad value [] (expected at least one value) (here)"),
+    ({"sizes": []}, "sizes = [] is not a list of integers (it is empty) (here)"),
     ({"mode": "c"}, "mode must be one of a, b, got 'c' (here)"),
     ({"cap": -1}, "cap must be ≥ 0, got -1 (here)"),
-    ({"fast": "yes"}, "fast has a bad value 'yes' (expected true or false) (here)"),
-    ({"name": 3}, "name has a bad value 3 (expected a string) (here)"),
+    ({"fast": "yes"}, "fast = 'yes' is not true or false (here)"),
+    ({"name": 3}, "name = 3 is not a string (here)"),
     ({"cuont": 3}, "unknown option 'cuont' in here — did you mean 'count'?"),
 ])
 def test_bad_values_are_refused_with_one_message(data, message):
@@ -78,12 +79,12 @@ def test_oracle_train_has_one_flag_per_declared_option():
 
 
 def test_command_line_and_recipe_refuse_a_value_the_same_way(tmp_path):
-    """`--demo-share 1.5` and `demo_share = 1.5` in a recipe's [oracle]: the same words."""
+    """`--demo-share 1.5` and `demo_share = 1.5` in a recipe's [oracle]: the same words, each naming the option as written."""
     result = runner.invoke(app, ["oracle", "train", "--env", "Pendulum-v1", "--steps", "100", "--demo-share", "1.5",
                                  "--out", str(tmp_path / "run")])
     assert result.exit_code == 2
     cli_error = result.output.strip().splitlines()[0]
-    assert cli_error.startswith("error: demo-share must be in [0, 1), got 1.5 (the command line)")
+    assert cli_error.startswith("error: --demo-share must be in [0, 1), got 1.5 (the command line)")
     recipe = tmp_path / "r.toml"
     recipe.write_text('[recipe]\nname = "r"\nenv = "Pendulum-v1"\n[oracle]\nsteps = 100\ndemo_share = 1.5\n'
                       '[record]\npolicies = ["oracle"]\nepisodes = 1\n[label]\nscores = ["reward"]\nsegments = 4\n'
@@ -91,12 +92,12 @@ def test_command_line_and_recipe_refuse_a_value_the_same_way(tmp_path):
     result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
     assert result.exit_code == 2
     recipe_error = result.output.strip().splitlines()[0]
-    assert recipe_error.startswith("error: demo-share must be in [0, 1), got 1.5 ([oracle] of ")
+    assert recipe_error.startswith("error: demo_share must be in [0, 1), got 1.5 ([oracle] of ")
     assert not (tmp_path / "run").exists() and not (tmp_path / "out").exists()
     # a string where an integer belongs is a user error in a recipe too, not an internal one
     recipe.write_text(recipe.read_text().replace("steps = 100", 'steps = "many"').replace("demo_share = 1.5\n", ""))
     result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
-    assert result.exit_code == 2 and "steps has a bad value 'many'" in result.output
+    assert result.exit_code == 2 and "steps = 'many' is not an integer" in result.output
 
 
 def test_the_stored_command_line_is_canonical():
@@ -105,3 +106,19 @@ def test_the_stored_command_line_is_canonical():
                         after=["--out", "runs/x"])
     assert text == ("pplkit oracle train --env Pendulum-v1 --steps 1000 --net 64,64 --lr 0.001 --no-save-buffer "
                     "--deterministic-eval --out runs/x")
+
+
+def test_label_has_one_flag_per_label_config_field_and_recipes_use_the_same_schema(tmp_path):
+    from pplkit.label.labeller import LabelConfig
+
+    flags = set(command_tree()["label"])
+    for field in option_fields(LabelConfig):
+        assert field.info.flags(field.name) in flags, field.name
+    assert len(option_fields(LabelConfig)) == len(dataclasses.fields(LabelConfig))
+    assert "--kl-samples" in flags  # once a recipe-only option
+    recipe = tmp_path / "r.toml"
+    recipe.write_text('[recipe]\nname = "r"\nenv = "Pendulum-v1"\n[oracle]\nzoo = "z"\n[record]\npolicies = ["random"]\n'
+                      'episodes = 1\n[label]\nscores = "reward"\nsegments = 4\nsegment_lenght = 5\n')
+    result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2
+    assert "unknown option 'segment_lenght' in [label] of" in result.output and "did you mean 'segment-length'" in result.output

@@ -193,7 +193,7 @@ def test_config_file(tmp_path):
     with pytest.raises(PplkitError, match="did you mean 'eval-every'"):
         load_config_file(path)
     path.write_text('steps = "many"\n')
-    with pytest.raises(PplkitError, match="bad value"):
+    with pytest.raises(PplkitError, match="steps = 'many' is not an integer"):
         load_config_file(path)
     path.write_text("steps = [\n")
     with pytest.raises(PplkitError, match="not valid TOML"):

@@ -41,6 +41,7 @@ import tomllib
 from pplkit.data import recipes_dir
 from pplkit.envs import describe_env
 from pplkit.errors import PplkitError
+from pplkit.options import options_from_mapping
 from pplkit.storage.rollouts import POLICY_KINDS  # the one list of behaviour kinds (the file schema's)
 
 SECTIONS = ("recipe", "oracle", "record", "label", "export")
@@ -93,30 +94,16 @@ class Recipe:
 
         options = {k: v for k, v in self.label.items() if k != "oracle"}
         options.setdefault("seed", self.seed)
-        if isinstance(options.get("scores"), str):
-            options["scores"] = [options["scores"]]
-        if "scores" in options:
-            options["scores"] = tuple(options["scores"])
-        fields = {f.name for f in dataclasses.fields(LabelConfig)}
-        _check_keys(options, fields, f"[label] of {self.path}", extra=("oracle",))
-        try:
-            return LabelConfig(**options)
-        except TypeError as exc:
-            raise PplkitError(f"bad [label] options in {self.path}: {exc}") from exc
+        return LabelConfig(**options_from_mapping(LabelConfig, options, f"[label] of {self.path}"))
 
 
-# The type of every value of a recipe section (checked by load_recipe before anything runs):
+# The type of every value of the recipe sections that have no option schema yet (checked by
+# load_recipe before anything runs; [oracle] and [label] are checked by TrainConfig's and
+# LabelConfig's schemas, pplkit.options):
 # "int", "float" (an int is fine), "str", "str-list" (a list of strings), "str|str-list",
 # "weights" (a table of id = number), "str|bool".
 RECORD_TYPES = {"policies": "str-list", "kind": "str", "noise": "float", "episodes": "int", "steps": "int",
                 "max_episode_steps": "int", "num_envs": "int", "compression": "str"}
-LABEL_TYPES = {"oracle": "str", "scores": "str|str-list", "label_score": "str", "gamma": "float", "value_samples": "int",
-               "q_reduce": "str", "kl_samples": "int", "label": "str", "temperature": "float", "beta": "float",
-               "bt_flip_rate": "float", "tie_threshold": "float",
-               "mistake_rate": "float", "skip_threshold": "float", "myopic_gamma": "float", "segments": "int",
-               "segment_length": "int", "pairing": "str", "policies": "weights", "seed": "int", "policy_labels": "str",
-               "policy_label_noise": "float", "batch_size": "int", "compression": "str", "truncation_tail": "str",
-               "tail_window": "int"}
 EXPORT_TYPES = {"formats": "str-list", "reference_episodes": "int", "compression": "str", "cpl_layout": "str"}
 RECIPE_TYPES = {"name": "str", "description": "str", "env": "str", "seed": "int"}
 _TYPE_WORDS = {"int": "an integer", "float": "a number", "str": "a string", "str-list": "a list of strings",
@@ -227,7 +214,7 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
     _check_keys(record, RECORD_KEYS, f"[record] of {path}")
     check_types(record, RECORD_TYPES, f"[record] of {path}")
     label = _normalize(data["label"], f"[label] of {path}")
-    check_types(label, LABEL_TYPES, f"[label] of {path}")
+    check_types(label, {"oracle": "str"}, f"[label] of {path}")  # the rest: LabelConfig's option schema
     export = _normalize(data.get("export", {"formats": ["hdf5"]}), f"[export] of {path}")
     _check_keys(export, EXPORT_KEYS, f"[export] of {path}")
     check_types(export, EXPORT_TYPES, f"[export] of {path}")

@@ -47,12 +47,13 @@ from pplkit.label.scores import (
     compute_scores,
     parse_score_models,
 )
-from pplkit.label.segments import PAIRINGS, Segments, make_pairs, pair_count, sample_segments
+from pplkit.label.segments import PAIRINGS, Segments, make_pairs, pair_count, policy_shares, sample_segments
 from pplkit.label.step_noise import NOISE_PAGE_STEPS, STREAM_KL, STREAM_VALUE_ACTIONS
 from pplkit.label.truncation import DEFAULT_TAIL, check_tail
 from pplkit.label.truncation import describe as describe_tail
+from pplkit.options import option
 from pplkit.storage.atomic import claim_output, refuse_output_onto_inputs
-from pplkit.storage.h5 import COMPRESSIONS
+from pplkit.storage.h5 import COMPRESSIONS, compression_or_none
 from pplkit.storage.labels import POLICY_LABEL_MODES, Labels, PolicyLabels, write_labels
 from pplkit.storage.rollouts import Rollouts, read_rollouts
 
@@ -93,31 +94,42 @@ class ModelOracle:
 class LabelConfig:
     """Every parameter of ``pplkit label`` (see ``pplkit label --help`` and docs/LABELS.md)."""
 
-    scores: tuple[str, ...] = ("advantage",)
-    label_score: str | None = None
-    gamma: float = 0.99
-    value_samples: int = 64
-    q_reduce: str = "mean"
-    kl_samples: int | None = None
-    label: str = "deterministic"
-    temperature: float | None = None
-    beta: float | None = None
-    bt_flip_rate: float | None = None
-    tie_threshold: float = 0.0
-    mistake_rate: float = 0.0
-    skip_threshold: float | None = None
-    myopic_gamma: float | None = None
-    segments: int = 20000
-    segment_length: int = 64
-    pairing: str = "sparse"
-    policies: dict[str, float] | None = None
-    seed: int = 0
-    policy_labels: str | None = None
-    policy_label_noise: float | None = None
-    batch_size: int = 65536
-    compression: str | None = None
-    truncation_tail: str = DEFAULT_TAIL
-    tail_window: int | None = None
+    scores: tuple[str, ...] = option(
+        ("advantage",), flag="--score",
+        help="Score model(s): reward, advantage, advantage-td, policy-regret. Repeat or comma-separate.")
+    label_score: str | None = option(None, help="Score model the labels use (default: the first --score).")
+    gamma: float = option(0.99, help="Discount γ of the scores.")
+    value_samples: int = option(64, help="N actions sampled from the oracle per state for V.")
+    q_reduce: str = option("mean", help="Twin critics: mean or min.")
+    kl_samples: int | None = option(
+        None, help="Monte-Carlo samples of KL(β ‖ π*) per state for non-sac behaviour kinds (default: --value-samples).")
+    label: str = option("deterministic", help="Label model: deterministic or bradley-terry.")
+    temperature: float | None = option(
+        None, help="τ of Bradley-Terry: P(a≻b) = sigmoid((S_a − S_b)/τ); larger = noisier (default 1).")
+    beta: float | None = option(
+        None, help="B-Pref's rationality β instead of τ: P(a≻b) = sigmoid(β (S_a − S_b)); larger = sharper.")
+    bt_flip_rate: float | None = option(
+        None, help="Scale-free Bradley-Terry: τ solved so that the mean sigmoid(−|S_a − S_b|/τ) of the labelled "
+                   "pairs is this (0 < q < 0.5).")
+    tie_threshold: float = option(0.0, help="|S_a − S_b| ≤ this → tie (0.5); B-Pref's equal threshold.")
+    mistake_rate: float = option(0.0, help="B-Pref ε: flip each label with this probability.")
+    skip_threshold: float | None = option(None, help="B-Pref skip: drop pairs whose two scores are both ≤ this.")
+    myopic_gamma: float | None = option(None, help="B-Pref myopic teacher: weight step t by γ_m^(L−1−t).")
+    segments: int = option(20000, help="Number of segments K.")
+    segment_length: int = option(64, help="Steps per segment L.")
+    pairing: str = option("sparse", help="dense (all K(K−1)/2 pairs) or sparse (K/2 disjoint pairs).")
+    policies: dict[str, float] | None = option(
+        None, flag="--policy-shares", parse=policy_shares,
+        help="Heterogeneous mix: the share of segments from each policy, ID=share,ID=share (sum 1).")
+    seed: int = option(0, help="Seed of every random draw.")
+    policy_labels: str | None = option(None, help="Attach policy labels: true, pseudo or noisy.")
+    policy_label_noise: float | None = option(None, help="σ of the Gaussian noise on log-probs (--policy-labels noisy).")
+    batch_size: int = option(65536, help="(state, action) pairs per critic forward pass.")
+    compression: str | None = option(None, parse=compression_or_none, help="HDF5 compression: none, gzip or lzf [none].")
+    truncation_tail: str = option(
+        DEFAULT_TAIL, help="policy-regret's KL after a time limit: bootstrap (mean KL of the episode's last steps / "
+                           "(1 − γ)) or zero (dropped).")
+    tail_window: int | None = option(None, help="Steps the bootstrap tail averages (default round(1/(1 − γ))).")
 
     @property
     def score_names(self) -> tuple[str, ...]:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -89,6 +90,23 @@ def parse_policy_shares(text: str | None) -> dict[str, float] | None:
         if policy_id in shares:
             raise PplkitError(f"--policy-shares names {policy_id!r} twice", "list each policy once")
         shares[policy_id] = share
+    if not shares:
+        return None
+    check_shares(shares)
+    return shares
+
+
+def policy_shares(value: str | Mapping[str, Any] | None) -> dict[str, float] | None:
+    """Policy shares from the command line's ``ID=share,…`` or a recipe's table ``{id = share}``."""
+    if value is None or isinstance(value, str):
+        return parse_policy_shares(value)
+    if not isinstance(value, Mapping) or not all(isinstance(k, str) for k in value):
+        raise PplkitError(f"policy shares {value!r} are not a table of policy id = share", 'write e.g. { "0.2" = 0.5, "0.5" = 0.5 }')
+    shares: dict[str, float] = {}
+    for key, share in value.items():
+        if isinstance(share, bool) or not isinstance(share, (int, float)):
+            raise PplkitError(f"policy share {share!r} of {key!r} is not a number", "write shares as fractions, e.g. 0.5")
+        shares[key] = float(share)
     if not shares:
         return None
     check_shares(shares)

@@ -216,9 +216,9 @@ class TrainConfig:
         return self.buffer_size if self.buffer_size is not None else min(SB3_DEFAULT_BUFFER, self.steps)
 
 
-def normalize_options(data: dict[str, Any], where: str = "config") -> dict[str, Any]:
+def normalize_options(data: dict[str, Any], where: str = "config", *, flags: bool = False) -> dict[str, Any]:
     """Checked ``TrainConfig`` keyword arguments of an options mapping (:func:`pplkit.options.options_from_mapping`)."""
-    return options_from_mapping(TrainConfig, data, where, help_hint="see pplkit oracle train --help")
+    return options_from_mapping(TrainConfig, data, where, help_hint="see pplkit oracle train --help", flags=flags)
 
 
 def load_config_file(path: Path) -> dict[str, Any]:

@@ -48,6 +48,16 @@ CHUNK_BYTES = 64 << 10
 MAX_CHUNK_BYTES = 64 << 20
 
 
+def compression_or_none(value: str | None) -> str | None:
+    """A compression as users write it (``none``, ``gzip``, ``lzf``, any case) → ``None``, ``"gzip"`` or ``"lzf"``."""
+    if value is None:
+        return None
+    if not isinstance(value, str):
+        raise PplkitError(f"compression {value!r} is not a name", "use gzip, lzf or none")
+    value = value.strip().lower()
+    return None if value in ("", "none") else value
+
+
 def default_command() -> str:
     """The command line that created a file (stored in its ``command`` attribute)."""
     return " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else ""
