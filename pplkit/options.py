@@ -1,0 +1,288 @@
+"""One schema for a stage's options: declared once on its frozen config dataclass.
+
+A stage's config (e.g. :class:`pplkit.oracle.train.TrainConfig`) declares each field with
+:func:`option`: its help text, its command-line flag(s), and the range or choices it must lie
+in. From that one declaration
+
+* :func:`options_from_mapping` turns a mapping (a recipe section, a TOML config file, the
+  parsed command line) into checked keyword arguments: unknown keys get a "did you mean",
+  values are converted by the field's type (``int``, ``float``, ``str``, ``bool``, ``X | None``,
+  ``tuple[int, ...]``/``tuple[float, ...]`` from a list or a comma string) and refused when
+  out of range, with the same message wherever they came from;
+* :func:`check_options` re-checks a built config (the Python API builds configs directly);
+* the CLI (``pplkit.cli.options``) generates the command's options, their ``--help`` and the
+  canonical command line stored in provenance.
+
+So a value means the same and is refused the same way on the command line and in a recipe.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import typing
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from pplkit.errors import PplkitError
+
+_KEY = "pplkit_option"
+
+
+@dataclasses.dataclass(frozen=True)
+class OptionInfo:
+    """What :func:`option` declares about a field (see there)."""
+
+    help: str
+    flag: str | None = None
+    off_flag: str | None = None
+    low: float | None = None
+    low_open: bool = False
+    high: float | None = None
+    high_open: bool = False
+    choices: tuple[str, ...] | None = None
+    hint: str = ""
+    cli: bool = True
+    aliases: tuple[str, ...] = ()
+    parse: Callable[[Any], Any] | None = None
+
+    def flags(self, name: str) -> str:
+        """The click declaration of the flag: ``--name`` or, for a bool, ``--name/--no-name``."""
+        return self.flag or "--" + name.replace("_", "-")
+
+    def problem(self, value: Any) -> str | None:
+        """Why ``value`` is out of range (``None`` if it is fine); tuples are checked item by item."""
+        items = value if isinstance(value, tuple) else (value,)
+        for item in items:
+            if item is None or isinstance(item, bool):
+                continue
+            if self.choices is not None and item not in self.choices:
+                return f"must be one of {', '.join(self.choices)}, got {item!r}"
+            if isinstance(item, (int, float)):
+                if isinstance(item, float) and not math.isfinite(item):
+                    return f"must be a finite number, got {item}"
+                if self.low is not None and (item < self.low or (self.low_open and item == self.low)):
+                    return f"must be {_range_text(self)}, got {item:g}"
+                if self.high is not None and (item > self.high or (self.high_open and item == self.high)):
+                    return f"must be {_range_text(self)}, got {item:g}"
+        return None
+
+
+def _range_text(info: OptionInfo) -> str:
+    if info.low == 0 and info.low_open and info.high is None:
+        return "positive"
+    if info.high is None:
+        return f"{'>' if info.low_open else '≥'} {info.low:g}"
+    if info.low is None:
+        return f"{'<' if info.high_open else '≤'} {info.high:g}"
+    return f"in {'(' if info.low_open else '['}{info.low:g}, {info.high:g}{')' if info.high_open else ']'}"
+
+
+def option(default: Any = dataclasses.MISSING, *, help: str, flag: str | None = None, off_flag: str | None = None,
+           low: float | None = None, low_open: bool = False, high: float | None = None, high_open: bool = False,
+           positive: bool = False, choices: tuple[str, ...] | None = None, hint: str = "", cli: bool = True,
+           aliases: tuple[str, ...] = (), parse: Callable[[Any], Any] | None = None) -> Any:
+    """A config field with its option schema.
+
+    Args:
+        default: the default (omit for a required option).
+        help: one line for ``--help`` (the dataclass docstring holds the long form).
+        flag: the command-line flag when not ``--<name-with-dashes>``.
+        off_flag: for a bool, the flag that turns it off (default ``--no-<name>``).
+        low, high: the range (inclusive unless ``low_open``/``high_open``); ``positive`` = > 0.
+        choices: the allowed strings.
+        hint: what to do about a bad value (the error's second half).
+        cli: whether the command line has it (some options live only in config files).
+        aliases: other keys a mapping may use for it (``task`` for ``env``).
+        parse: converts a value where the field's type alone does not say how (a table of
+            policy shares from ``ID=share,…`` or a mapping); may raise :class:`PplkitError`.
+    """
+    if positive:
+        low, low_open = 0, True
+    info = OptionInfo(help=help, flag=flag, off_flag=off_flag, low=low, low_open=low_open, high=high, high_open=high_open,
+                      choices=choices, hint=hint, cli=cli, aliases=aliases, parse=parse)
+    if default is dataclasses.MISSING:
+        return dataclasses.field(metadata={_KEY: info})
+    if isinstance(default, (list, dict, set)):
+        raise TypeError("use a tuple (immutable) as a default")
+    return dataclasses.field(default=default, metadata={_KEY: info})
+
+
+@dataclasses.dataclass(frozen=True)
+class OptionField:
+    """One declared option of a config class: its name, type, default and :class:`OptionInfo`."""
+
+    name: str
+    kind: type
+    optional: bool
+    item: type | None
+    default: Any
+    info: OptionInfo
+
+    @property
+    def key(self) -> str:
+        """The name as users write it (dashes)."""
+        return self.name.replace("_", "-")
+
+    @property
+    def required(self) -> bool:
+        return self.default is dataclasses.MISSING
+
+
+def option_fields(cls: type) -> list[OptionField]:
+    """The declared options of config class ``cls``, in field order."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        info = f.metadata.get(_KEY)
+        if info is None:
+            continue
+        kind, optional, item = _unpack(hints[f.name])
+        out.append(OptionField(f.name, kind, optional, item, f.default, info))
+    return out
+
+
+def _unpack(hint: Any) -> tuple[type, bool, type | None]:
+    """(base type, optional, tuple item type) of an annotation such as ``tuple[int, ...] | None``."""
+    args = typing.get_args(hint)
+    optional = False
+    if type(None) in args:
+        optional = True
+        rest = [a for a in args if a is not type(None)]
+        hint = rest[0]
+        args = typing.get_args(hint)
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        return tuple, optional, args[0]
+    if origin is dict:
+        return dict, optional, None
+    return hint, optional, None
+
+
+_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+
+
+def _convert(field: OptionField, value: Any) -> Any:
+    """``value`` as the field's type; raises ``ValueError`` saying what was expected (``is not …``).
+
+    Scalars must already have their type (a TOML file types its values; Typer parses the
+    command line's); only a list may come as one comma string (``--net 256,256``), whose
+    items are then parsed.
+    """
+    if field.info.parse is not None:
+        return field.info.parse(value)
+    if field.kind is tuple:
+        what = f"a list of {_WORDS[field.item].removeprefix('an ').removeprefix('a ')}s"  # type: ignore[index]
+        if isinstance(value, str):
+            items: Any = [v.strip() for v in value.split(",") if v.strip()]
+            parse = True
+        elif isinstance(value, (list, tuple)):
+            items, parse = value, False
+        else:
+            raise ValueError(f"is not {what}")
+        try:
+            out = tuple(_scalar(field.item, v, parse=parse) for v in items)  # type: ignore[arg-type]
+        except ValueError:
+            raise ValueError(f"is not {what}") from None
+        if not out:
+            raise ValueError(f"is not {what} (it is empty)")
+        return out
+    return _scalar(field.kind, value)
+
+
+def _scalar(kind: type, value: Any, parse: bool = False) -> Any:
+    """``value`` as ``kind``; ``parse``: it may be the text of one (an item of a comma list)."""
+    if kind not in _WORDS:
+        raise TypeError(f"unsupported option type {kind}")
+    fail = ValueError(f"is not {_WORDS[kind]}")
+    if kind is str:
+        if not isinstance(value, str):
+            raise fail
+        return value
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise fail
+        return value
+    if isinstance(value, bool):
+        raise fail
+    if isinstance(value, str):
+        if not parse:
+            raise fail
+        try:
+            value = float(value)
+        except ValueError:
+            raise fail from None
+    if not isinstance(value, (int, float)):
+        raise fail
+    if kind is float:
+        return float(value)
+    if isinstance(value, float) and not value.is_integer():
+        raise fail
+    return int(value)
+
+
+def _refuse(field: OptionField, why: str, where: str, shown: Any = dataclasses.MISSING, name: str = "") -> PplkitError:
+    """``<name> must be …, got …`` or ``<name> = <value> is not …``, then where it came from.
+
+    ``name`` is the option as the user wrote it (a recipe's key, a command's flag).
+    """
+    at = f" ({where})" if where else ""
+    hint = field.info.hint or (f"use one of {', '.join(field.info.choices)}" if field.info.choices else field.info.help)
+    name = name or field.key
+    subject = name if shown is dataclasses.MISSING else f"{name} = {shown!r}"
+    return PplkitError(f"{subject} {why}{at}", hint)
+
+
+def options_from_mapping(cls: type, data: Mapping[str, Any], where: str = "", *, help_hint: str = "",
+                         flags: bool = False) -> dict[str, Any]:
+    """Checked keyword arguments of ``cls`` from ``data`` (keys with ``-`` or ``_``; ``None`` values skipped).
+
+    Raises :class:`PplkitError` on an unknown key (with the closest known one), a value of the
+    wrong type, or a value out of range; ``where`` names the source in the message, which
+    names the option by its key as written, or with ``flags`` (the parsed command line) by
+    its flag.
+    """
+    fields = {f.name: f for f in option_fields(cls)}
+    aliases = {a: f.name for f in fields.values() for a in f.info.aliases}
+    out: dict[str, Any] = {}
+    for raw_key, value in data.items():
+        key = raw_key.replace("-", "_")
+        key = aliases.get(key, key)
+        if key not in fields:
+            known = [k.replace("_", "-") for k in list(fields) + list(aliases)]
+            close = difflib.get_close_matches(raw_key.replace("_", "-"), known, n=1)
+            at = f" in {where}" if where else ""
+            raise PplkitError(f"unknown option {raw_key!r}{at}",
+                              f"did you mean {close[0]!r}?" if close else help_hint or f"known keys: {', '.join(known)}")
+        if value is None:
+            continue
+        field = fields[key]
+        name = field.info.flags(field.name) if flags else raw_key
+        try:
+            converted = _convert(field, value)
+        except ValueError as exc:
+            raise _refuse(field, str(exc), where, shown=value, name=name) from exc
+        except PplkitError as exc:  # a field's own parser: say which option and where
+            raise PplkitError(f"{name}: {exc.what}" + (f" ({where})" if where else ""), exc.hint) from exc
+        why = field.info.problem(converted)
+        if why is not None:
+            raise _refuse(field, why, where, name=name)
+        out[key] = converted
+    return out
+
+
+def check_options(config: Any) -> None:
+    """Refuse a built config whose declared options are out of range (the Python API's path)."""
+    for field in option_fields(type(config)):
+        value = getattr(config, field.name)
+        if value is None and not field.optional:
+            raise _refuse(field, "needs a value", "")
+        if value is None:
+            continue
+        why = field.info.problem(value)
+        if why is not None:
+            raise _refuse(field, why, "")
+
+
+__all__ = ["OptionField", "OptionInfo", "check_options", "option", "option_fields", "options_from_mapping"]
