@@ -112,3 +112,13 @@ def test_a_non_editable_install_outside_the_checkout_builds_the_demo(tmp_path):
         assert f.attrs["kind"] == "dataset" and len(f["pairs/label"]) == 3000
     checked = subprocess.run([pplkit, "validate", "demo/dataset.h5"], capture_output=True, text=True, env=env, cwd=work)
     assert checked.returncode == 0, checked.stdout + checked.stderr
+
+
+def test_setup_cfg_installs_every_package_of_the_source():
+    import configparser
+
+    cfg = configparser.ConfigParser()
+    cfg.read(ROOT / "setup.cfg")
+    listed = set(cfg["options"]["packages"].split())
+    found = {"pplkit", "pplkit.cli", "pplkit.datasets"} | {f"pplkit.{p.parent.name}" for p in (ROOT / "pplkit").glob("*/__init__.py")}
+    assert found - listed == set()  # a package missing here is missing from a non-editable install
