@@ -24,7 +24,7 @@ def _fmt(value: object, digits: int = 3) -> str:
 
 
 def info(
-    path: Path = typer.Argument(..., help="A rollouts, labels or dataset file."),
+    path: Path = typer.Argument(..., help="A rollouts, labels, dataset or images file."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Summarize a pplkit file: what it is, sizes, episodes per policy, label balance.
@@ -50,6 +50,13 @@ def info(
             t.add_row(p["id"], p["kind"], str(p["episodes"]), str(p["steps"]), _fmt(p["success_rate"], 2),
                       _fmt(p["mean_return"], 1), _fmt(p["checkpoint_success_rate"], 2), _fmt(p["train_step"]))
         console.print(t)
+    if "frames" in summary:
+        fr = summary["frames"]
+        final = f" + {fr['final_frames']} final observations" if fr["final_frames"] else ""
+        ref = f"; steps of {fr['rollouts']['path']}" if fr["rollouts"] else ""
+        console.print(f"{fr['frames']} frames{final} of {fr['height']}×{fr['width']} from camera {fr['camera']} "
+                      f"({'fast' if fr['fast'] else 'full'} quality, {fr['backend']}, MuJoCo {fr['mujoco_version']}), "
+                      f"{fr['coverage']} steps{ref}", soft_wrap=True)
     if "labels" in summary:
         lb = summary["labels"]
         console.print(f"{lb['segments']} segments of {lb['segment_length']} steps, {lb['pairs']} pairs; "

@@ -31,7 +31,29 @@ def summarize_file(path: Path | str) -> dict[str, Any]:
         summary["rollouts"] = summarize_rollouts(read_rollouts(path))
     if kind in ("labels", "dataset"):
         summary["labels"] = summarize_labels(read_labels(path))
+    if kind in ("images", "rollouts", "dataset"):
+        frames = summarize_frames(path)
+        if frames is not None:
+            summary["frames"] = frames
     return summary
+
+
+def summarize_frames(path: Path | str) -> dict[str, Any] | None:
+    """Rendered frames of a file (count, size, settings, coverage, rollouts reference), or ``None`` if it has none."""
+    from pplkit.storage.images import read_frames
+
+    frames = read_frames(path, lazy=True)
+    if frames is None:
+        return None
+    height, width = frames.size
+    render = frames.render
+    coverage = render.get("coverage") if isinstance(render.get("coverage"), dict) else {}
+    return {
+        "frames": frames.n_frames, "final_frames": 0 if frames.final_image is None else int(len(frames.final_image)),
+        "height": height, "width": width, "camera": render.get("camera"), "fast": render.get("fast"),
+        "backend": render.get("backend"), "mujoco_version": render.get("mujoco_version"),
+        "coverage": coverage.get("mode"), "rollouts": frames.rollouts or None,
+    }
 
 
 def summarize_rollouts(r: Any) -> dict[str, Any]:

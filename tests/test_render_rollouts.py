@@ -110,6 +110,14 @@ def test_the_images_file_round_trips_with_its_provenance(files):
     np.testing.assert_array_equal(images.image[[5, 41]], read_images(files / "images.h5", lazy=False).image[[5, 41]])
     result = _invoke(["validate", files / "images.h5"])
     assert result.exit_code == 0, result.output
+    import json
+
+    for name, ref in (("images.h5", images.rollouts), ("rollouts.h5", None)):  # pplkit info names the frames
+        result = _invoke(["info", files / name, "--json"])
+        assert result.exit_code == 0, result.output
+        assert json.loads(result.output)["frames"] == {
+            "frames": 60, "final_frames": 3, "height": 64, "width": 64, "camera": "corner", "fast": True,
+            "backend": images.render["backend"], "mujoco_version": mujoco.__version__, "coverage": "all", "rollouts": ref}
     with open_h5(files / "images.h5") as f:  # one frame per chunk, compressed
         assert f["frames/image"].chunks == (1, 64, 64, 3) and f["frames/image"].compression == "gzip"
 
