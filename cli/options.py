@@ -47,7 +47,7 @@ def _flags(field: OptionField) -> tuple[str, ...]:
     if field.kind is bool:
         off = field.info.off_flag or "--no-" + flag.removeprefix("--")
         return (f"{flag}/{off}",)
-    return (flag,)
+    return (flag, *field.info.extra_flags)
 
 
 

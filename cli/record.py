@@ -10,89 +10,36 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from pplkit.cli.errors import on_interrupt, resume_argv
-from pplkit.cli.policies import POLICY_HELP, policy_keys
-from pplkit.envs import describe_env, has_success_signal, make_env
-from pplkit.errors import PplkitError
-from pplkit.oracle.zoo import load_zoo, off_target
+from pplkit.cli.options import with_config_options
+from pplkit.envs import has_success_signal
+from pplkit.options import options_from_mapping
+from pplkit.record.config import RecordConfig, resolve_behaviours
 from pplkit.record.journal import journal_dir
-from pplkit.record.recorder import (
-    RecordProgress,
-    check_counts,
-    random_behaviour,
-    record_rollouts,
-    scripted_behaviour,
-    zoo_behaviours,
-)
-from pplkit.storage.rollouts import POLICY_KINDS
+from pplkit.record.recorder import RecordProgress, record_rollouts
 
 console = Console()
 err_console = Console(stderr=True)
-COMPRESSIONS = ("none", "gzip", "lzf")
-DEFAULT_NOISE = 0.3  # CPL's rollout noise
 
 
+@with_config_options(RecordConfig)
 def record(
-    policies: list[str] = typer.Option(
-        [], "--policy", "--policies", help=f"{POLICY_HELP}; 'random' = uniform actions; "
-                                           "'scripted' = Meta-World's scripted expert with --noise. Required."),
     out: Path = typer.Option(..., "--out", "-o", help="Rollouts file to write (HDF5)."),
     zoo: Path | None = typer.Option(None, "--zoo", help="Policy zoo folder (from pplkit oracle train)."),
-    episodes: int | None = typer.Option(None, "--episodes", help="Episodes per policy."),
-    steps: int | None = typer.Option(
-        None, "--steps", help="Instead of --episodes: at least this many steps per policy, in whole episodes."),
-    kind: str = typer.Option(
-        "sac", "--kind",
-        help="Behaviour kind for zoo policies: sac | gaussian-noise | deterministic; scripted = only the scripted expert."),
-    noise: float | None = typer.Option(
-        None, "--noise", help=f"σ of --kind gaussian-noise and of the scripted expert (default {DEFAULT_NOISE}, CPL's)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of every random stream (envs, policy noise)."),
-    max_episode_steps: int | None = typer.Option(None, "--max-episode-steps", help="Time limit per episode (default: the env's)."),
-    num_envs: int = typer.Option(8, "--num-envs", help="Envs stepped together in this process, one batched forward per step."),
+    task: str | None = typer.Option(None, "--task", "--env", help="Environment, for --policy random or scripted without a zoo."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted recording of --out (same arguments)."),
-    compression: str = typer.Option("none", "--compression", help="HDF5 compression: none | gzip | lzf."),
-    task: str | None = typer.Option(None, "--task", "--env", help="Environment, for --policy random without a zoo."),
-    sim_state: bool = typer.Option(True, "--sim-state/--no-sim-state",
-                                   help="Store each step's simulator state (MuJoCo envs), so steps can be restored and rendered."),
+    options: dict | None = None,
 ) -> None:
     """Record rollouts of behaviour policies, every step tagged with policy id and exact log-prob.
 
     Example: pplkit record --zoo zoo/ --policy 0.2,0.5 --kind gaussian-noise --episodes 100 --out rollouts.h5
     (a scripted expert beside them: --policy 0.2,0.5,scripted --noise 0.3; --policies is the same option)
     """
-    if kind not in POLICY_KINDS:
-        raise PplkitError(f"unknown --kind {kind!r}", f"use one of {', '.join(POLICY_KINDS)}")
-    keys = policy_keys(policies, required=True)
-    if noise is not None and kind not in ("gaussian-noise", "scripted") and "scripted" not in keys:
-        raise PplkitError(f"--noise applies to --kind gaussian-noise and the scripted expert, not {kind}",
-                          "drop --noise or pass --kind gaussian-noise")
-    sigma = DEFAULT_NOISE if noise is None else noise
-    if not sigma > 0:
-        raise PplkitError(f"--noise must be positive, got {sigma}", "pass e.g. --noise 0.3")
-    if compression not in COMPRESSIONS:
-        raise PplkitError(f"unknown --compression {compression!r}", f"use one of {', '.join(COMPRESSIONS)}")
-    check_counts(episodes, steps, num_envs, seed)
-
-    if zoo is None:
-        others = [k for k in keys if k not in ("random", "scripted")]
-        if others:
-            raise PplkitError(f"policy {others[0]!r} needs a zoo", "pass --zoo DIR, or record --policy random --env TASK")
-        if task is None:
-            raise PplkitError(f"--policy {','.join(keys)} without --zoo needs an environment",
-                              "pass --env TASK, e.g. --env button-press-v3")
-        desc = describe_env(task)
-        space = make_env(desc).action_space
-        behaviours = [random_behaviour(space) if k == "random" else scripted_behaviour(desc, sigma, space) for k in keys]
-    else:
-        if not zoo.exists():
-            raise PplkitError(f"zoo folder {zoo} does not exist", "pass the --out folder of pplkit oracle train")
-        z = load_zoo(zoo)
-        desc = z.env
-        if task is not None and describe_env(task).env_id != desc.env_id:
-            raise PplkitError(f"--env {task} differs from the zoo's environment {desc.env_id}",
-                              "drop --env; zoo policies record on their own env")
-        behaviours = zoo_behaviours(z, keys, kind=kind, sigma=sigma)
-        for warning in off_target(z, keys):
-            err_console.print(f"warning: {warning}", soft_wrap=True)
+    config = RecordConfig(**{"policies": (), **options_from_mapping(RecordConfig, options or {}, "the command line", flags=True)})
+    config.check()
+    desc, behaviours, warnings = resolve_behaviours(config, zoo, task)
+    for warning in warnings:
+        err_console.print(f"warning: {warning}", soft_wrap=True)
+    episodes, steps = config.episodes, config.steps
 
     if resume and not journal_dir(out).exists():
         err_console.print(f"no journal of an interrupted recording of {out}: recording from the start")
@@ -122,9 +69,9 @@ def record(
 
     try:
         result = record_rollouts(
-            desc, behaviours, episodes=episodes, steps=steps, seed=seed, max_episode_steps=max_episode_steps,
-            num_envs=num_envs, out=out, resume=resume, compression=None if compression == "none" else compression,
-            progress=on_progress, sim_state=sim_state,
+            desc, behaviours, episodes=episodes, steps=steps, seed=config.seed, max_episode_steps=config.max_episode_steps,
+            num_envs=config.num_envs, out=out, resume=resume, compression=config.compression,
+            progress=on_progress, sim_state=config.sim_state,
         )
         if started:
             bar.update(task_id, completed=total)

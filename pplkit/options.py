@@ -46,6 +46,7 @@ class OptionInfo:
     cli: bool = True
     aliases: tuple[str, ...] = ()
     parse: Callable[[Any], Any] | None = None
+    extra_flags: tuple[str, ...] = ()
 
     def flags(self, name: str) -> str:
         """The click declaration of the flag: ``--name`` or, for a bool, ``--name/--no-name``."""
@@ -82,7 +83,8 @@ def _range_text(info: OptionInfo) -> str:
 def option(default: Any = dataclasses.MISSING, *, help: str, flag: str | None = None, off_flag: str | None = None,
            low: float | None = None, low_open: bool = False, high: float | None = None, high_open: bool = False,
            positive: bool = False, choices: tuple[str, ...] | None = None, hint: str = "", cli: bool = True,
-           aliases: tuple[str, ...] = (), parse: Callable[[Any], Any] | None = None) -> Any:
+           aliases: tuple[str, ...] = (), parse: Callable[[Any], Any] | None = None,
+           extra_flags: tuple[str, ...] = ()) -> Any:
     """A config field with its option schema.
 
     Args:
@@ -97,11 +99,13 @@ def option(default: Any = dataclasses.MISSING, *, help: str, flag: str | None = 
         aliases: other keys a mapping may use for it (``task`` for ``env``).
         parse: converts a value where the field's type alone does not say how (a table of
             policy shares from ``ID=share,…`` or a mapping); may raise :class:`PplkitError`.
+        extra_flags: other command-line names of the option (``--policies`` beside ``--policy``).
     """
     if positive:
         low, low_open = 0, True
     info = OptionInfo(help=help, flag=flag, off_flag=off_flag, low=low, low_open=low_open, high=high, high_open=high_open,
-                      choices=choices, hint=hint, cli=cli, aliases=aliases, parse=parse)
+                      choices=choices, hint=hint, cli=cli, aliases=aliases, parse=parse,
+                      extra_flags=extra_flags)
     if default is dataclasses.MISSING:
         return dataclasses.field(metadata={_KEY: info})
     if isinstance(default, (list, dict, set)):
@@ -253,7 +257,7 @@ def options_from_mapping(cls: type, data: Mapping[str, Any], where: str = "", *,
             known = [k.replace("_", "-") for k in list(fields) + list(aliases)]
             close = difflib.get_close_matches(raw_key.replace("_", "-"), known, n=1)
             at = f" in {where}" if where else ""
-            raise PplkitError(f"unknown option {raw_key!r}{at}",
+            raise PplkitError(f"unknown {'option' if flags else 'key'} {raw_key!r}{at}",
                               f"did you mean {close[0]!r}?" if close else help_hint or f"known keys: {', '.join(known)}")
         if value is None:
             continue

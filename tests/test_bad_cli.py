@@ -45,13 +45,14 @@ CASES = [
     (["record", *RECORD[:3], "nope", *RECORD[4:], "--out", "{out}/r.h5"], "no policy 'nope'"),
     (["record", "--zoo", "{zoo}", "--policies", "0.2", "--episodes", "0", "--out", "{out}/r.h5"], "--episodes"),
     (["record", "--zoo", "{zoo}", "--policies", "0.2", "--episodes", "1", "--steps", "5", "--out", "{out}/r.h5"], "--steps"),
-    (["record", *RECORD, "--kind", "greedy", "--out", "{out}/r.h5"], "unknown --kind 'greedy'"),
+    (["record", *RECORD, "--kind", "greedy", "--out", "{out}/r.h5"], "--kind must be one of sac, gaussian-noise, "
+     "random, deterministic, scripted, got 'greedy'"),
     (["record", *RECORD, "--noise", "0.3", "--out", "{out}/r.h5"], "--noise applies to --kind gaussian-noise"),
     (["record", "--zoo", "{out}/nozoo", "--policies", "0.2", "--episodes", "1", "--out", "{out}/r.h5"], "does not exist"),
     (["record", "--policies", "random", "--env", "Nope-v9", "--episodes", "1", "--out", "{out}/r.h5"], "unknown environment"),
     (["record", *RECORD, "--out", "{out}/no/such/folder/r.h5"], "does not exist"),
     (["record", *RECORD, "--num-envs", "0", "--out", "{out}/r.h5"], "--num-envs"),
-    (["record", *RECORD, "--compression", "zstd", "--out", "{out}/r.h5"], "unknown --compression 'zstd'"),
+    (["record", *RECORD, "--compression", "zstd", "--out", "{out}/r.h5"], "--compression must be one of none, gzip, lzf, got 'zstd'"),
     (["record", *RECORD, "--out", "{out}"], "is a folder"),
     (["record", "--zoo", "{zoo}", "--policies", "0.2", "--episodes", "many", "--out", "{out}/r.h5"], "Invalid value for '--episodes'"),
     # label

@@ -194,7 +194,7 @@ def recipe_text(zoo: Path, section: str, key: str, value: str | None) -> str:
 # (section, key, TOML value, fragment of the error line)
 RECIPE_CASES = [
     ("record", "episodes", '"ten"', "episodes = 'ten'"),
-    ("record", "episodes", "2.5", "must be an integer"),
+    ("record", "episodes", "2.5", "episodes = 2.5 is not an integer"),
     ("record", "num_envs", '"8"', "num_envs"),
     ("record", "max_episode_steps", "1.5", "max_episode_steps"),
     ("record", "policies", '"0.2"', "policies"),

@@ -49,7 +49,7 @@ def test_values_are_converted_by_the_field_type():
     ({"cap": -1}, "cap must be ≥ 0, got -1 (here)"),
     ({"fast": "yes"}, "fast = 'yes' is not true or false (here)"),
     ({"name": 3}, "name = 3 is not a string (here)"),
-    ({"cuont": 3}, "unknown option 'cuont' in here — did you mean 'count'?"),
+    ({"cuont": 3}, "unknown key 'cuont' in here — did you mean 'count'?"),
 ])
 def test_bad_values_are_refused_with_one_message(data, message):
     with pytest.raises(PplkitError) as info:
@@ -121,4 +121,26 @@ def test_label_has_one_flag_per_label_config_field_and_recipes_use_the_same_sche
                       'episodes = 1\n[label]\nscores = "reward"\nsegments = 4\nsegment_lenght = 5\n')
     result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
     assert result.exit_code == 2
-    assert "unknown option 'segment_lenght' in [label] of" in result.output and "did you mean 'segment-length'" in result.output
+    assert "unknown key 'segment_lenght' in [label] of" in result.output and "did you mean 'segment-length'" in result.output
+
+
+def test_record_options_come_from_record_config_on_the_command_line_and_in_recipes(tmp_path):
+    from pplkit.record.config import RecordConfig
+
+    flags = set(command_tree()["record"])
+    for field in option_fields(RecordConfig):
+        assert field.info.flags(field.name) in flags, field.name
+    assert {"--policy", "--policies"} <= flags
+    cli = runner.invoke(app, ["record", "--env", "Pendulum-v1", "--policy", "random", "--episodes", "0",
+                              "--out", str(tmp_path / "r.h5")])
+    assert cli.exit_code == 2 and cli.output.startswith("error: --episodes must be positive, got 0 (the command line)")
+    recipe = tmp_path / "r.toml"
+    body = ('[recipe]\nname = "r"\nenv = "Pendulum-v1"\n[oracle]\nzoo = "z"\n[record]\npolicies = ["oracle"]\n{record}'
+            '[label]\nscores = "reward"\nsegments = 4\nsegment_length = 5\n')
+    for record, message in [("episodes = 0\n", "error: episodes must be positive, got 0 ([record] of "),
+                            ("episodes = 1\nseed = 3\n", "error: [record] of "),
+                            ("episodes = 1\nnoise = -1.0\n", "error: noise must be positive, got -1 ([record] of ")]:
+        recipe.write_text(body.format(record=record))
+        result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
+        assert result.exit_code == 2 and result.output.startswith(message), result.output
+    assert not (tmp_path / "r.h5").exists() and not (tmp_path / "out").exists()

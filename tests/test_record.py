@@ -336,8 +336,8 @@ def test_metaworld_goals_success_and_sac_log_probs(tmp_path):
         (["--policies", "0.2", "--episodes", "1", "--noise", "0.1"], "--noise applies to --kind gaussian-noise"),
         (["--policies", "0.2"], "give exactly one of episodes or steps"),
         (["--policies", "0.2,0.2", "--episodes", "1"], "listed twice"),
-        (["--policies", "0.2", "--episodes", "1", "--kind", "greedy"], "unknown --kind 'greedy'"),
-        (["--policies", "0.2", "--episodes", "1", "--num-envs", "0"], "num_envs must be positive"),
+        (["--policies", "0.2", "--episodes", "1", "--kind", "greedy"], "--kind must be one of"),
+        (["--policies", "0.2", "--episodes", "1", "--num-envs", "0"], "--num-envs must be positive"),
     ],
 )
 def test_bad_input_one_error_line_exit_2(zoo, tmp_path, args, fragment):

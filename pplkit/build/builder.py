@@ -247,29 +247,30 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
 
     # ---- record
     rollouts_path = out / "rollouts.h5"
-    rec = dict(recipe.record)
+    rec = recipe.record_config()
 
     def record(resumable: bool) -> None:
+        from pplkit.record.config import resolve_behaviours
         from pplkit.record.journal import journal_dir
-        from pplkit.record.recorder import record_rollouts, zoo_behaviours
+        from pplkit.record.recorder import record_rollouts
 
         journal = journal_dir(rollouts_path)
         resume = resumable and journal.exists()
         if journal.exists() and not resume:
             shutil.rmtree(journal)  # a journal of other options (or --force): start over
-        behaviours = zoo_behaviours(zoo, list(rec["policies"]), kind=rec.get("kind", "sac"), sigma=float(rec.get("noise", 0.3)))
-        for warning in off_target(zoo, list(rec["policies"])):
+        desc, behaviours, warnings = resolve_behaviours(rec, zoo)
+        for warning in warnings:
             say(f"warning: {warning}")
         say(f"record: {', '.join(b.record.id for b in behaviours)} → {rollouts_path}{' (resuming)' if resume else ''}")
         record_rollouts(
-            zoo.env.with_seed(recipe.seed), behaviours, episodes=rec.get("episodes"), steps=rec.get("steps"),
-            seed=recipe.seed, max_episode_steps=rec.get("max_episode_steps"), num_envs=int(rec.get("num_envs", 8)),
-            out=rollouts_path, resume=resume, compression=rec.get("compression"),
+            desc.with_seed(rec.seed), behaviours, episodes=rec.episodes, steps=rec.steps,
+            seed=rec.seed, max_episode_steps=rec.max_episode_steps, num_envs=rec.num_envs,
+            out=rollouts_path, resume=resume, compression=rec.compression, sim_state=rec.sim_state,
             progress=progress("record") if progress else None,
             command=f"pplkit build {recipe.path} (record)", executor=executor,
         )
 
-    rollouts_sum = stages.run("record", _key("record", {**rec, "env": recipe.env, "seed": recipe.seed}, {"zoo.json": zoo_sum}),
+    rollouts_sum = stages.run("record", _key("record", {**rec.to_dict(), "env": recipe.env}, {"zoo.json": zoo_sum}),
                               lambda: {"rollouts.h5": content_checksum(rollouts_path) or ""}, record)["rollouts.h5"]
     files["rollouts"] = rollouts_path
     rollouts_sum = _required(rollouts_sum, "rollouts file", rollouts_path, "record")
@@ -280,7 +281,7 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
     labels_path = out / "labels.h5"
     config = recipe.label_config()
     if config.policies:
-        ids = _policy_ids(zoo, list(config.policies), float(rec.get("noise", 0.3)))
+        ids = _policy_ids(zoo, list(config.policies), rec.sigma)
         config = dataclasses.replace(config, policies=dict(zip(ids, config.policies.values())))
     oracle_key = str(recipe.label.get("oracle", "oracle"))
     needs_oracle = any(name != "reward" for name in config.score_names)

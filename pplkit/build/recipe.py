@@ -42,11 +42,9 @@ from pplkit.data import recipes_dir
 from pplkit.envs import describe_env
 from pplkit.errors import PplkitError
 from pplkit.options import options_from_mapping
-from pplkit.storage.rollouts import POLICY_KINDS  # the one list of behaviour kinds (the file schema's)
 
 SECTIONS = ("recipe", "oracle", "record", "label", "export")
 RECIPE_KEYS = ("name", "description", "env", "seed")
-RECORD_KEYS = ("policies", "kind", "noise", "episodes", "steps", "max_episode_steps", "num_envs", "compression")
 EXPORT_KEYS = ("formats", "reference_episodes", "compression", "cpl_layout")
 EXPORT_FORMATS = ("hdf5", "cpl", "pt", "minari")
 
@@ -88,6 +86,15 @@ class Recipe:
                               'add zoo = "path/to/zoo" or steps = 1000000')
         return TrainConfig.from_dict(options, where=f"[oracle] of {self.path}")
 
+    def record_config(self) -> Any:
+        """The ``RecordConfig`` of the record stage (the recipe's seed)."""
+        from pplkit.record.config import RecordConfig
+
+        if "seed" in self.record:
+            raise PplkitError(f"[record] of {self.path} sets seed", "set the seed once, in [recipe]")
+        options = {**self.record, "seed": self.seed}
+        return RecordConfig(**options_from_mapping(RecordConfig, options, f"[record] of {self.path}"))
+
     def label_config(self) -> Any:
         """The ``LabelConfig`` of the label stage."""
         from pplkit.label.labeller import LabelConfig
@@ -102,8 +109,6 @@ class Recipe:
 # LabelConfig's schemas, pplkit.options):
 # "int", "float" (an int is fine), "str", "str-list" (a list of strings), "str|str-list",
 # "weights" (a table of id = number), "str|bool".
-RECORD_TYPES = {"policies": "str-list", "kind": "str", "noise": "float", "episodes": "int", "steps": "int",
-                "max_episode_steps": "int", "num_envs": "int", "compression": "str"}
 EXPORT_TYPES = {"formats": "str-list", "reference_episodes": "int", "compression": "str", "cpl_layout": "str"}
 RECIPE_TYPES = {"name": "str", "description": "str", "env": "str", "seed": "int"}
 _TYPE_WORDS = {"int": "an integer", "float": "a number", "str": "a string", "str-list": "a list of strings",
@@ -210,9 +215,7 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
             raise PplkitError(f"[oracle] of {path} has both zoo and training options", "use a trained zoo or train one, not both")
         check_types(oracle, {"zoo": "str"}, f"[oracle] of {path}")
         oracle["zoo"] = (path.parent / str(oracle["zoo"])).resolve()
-    record = _normalize(data["record"], f"[record] of {path}")
-    _check_keys(record, RECORD_KEYS, f"[record] of {path}")
-    check_types(record, RECORD_TYPES, f"[record] of {path}")
+    record = _normalize(data["record"], f"[record] of {path}")  # checked by RecordConfig's option schema
     label = _normalize(data["label"], f"[label] of {path}")
     check_types(label, {"oracle": "str"}, f"[label] of {path}")  # the rest: LabelConfig's option schema
     export = _normalize(data.get("export", {"formats": ["hdf5"]}), f"[export] of {path}")
@@ -228,19 +231,14 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
 def check_recipe(recipe: Recipe) -> None:
     """Check the values of every stage (the same checks the commands make)."""
     where = recipe.path
+    policies = recipe.record.get("policies")
+    if not isinstance(policies, list) or not policies:
+        raise PplkitError(f"[record] policies of {where} must be a list of zoo ids or aliases", 'e.g. policies = ["0.2", "0.5"]')
+    recipe.record_config().check()
     if recipe.zoo_path is None:
         from pplkit.oracle.train import validate_config
 
         validate_config(recipe.train_config())
-    policies = recipe.record.get("policies")
-    if not isinstance(policies, list) or not policies or not all(isinstance(p, str) for p in policies):
-        raise PplkitError(f"[record] policies of {where} must be a list of zoo ids or aliases", 'e.g. policies = ["0.2", "0.5"]')
-    kind = recipe.record.get("kind", "sac")
-    if kind not in POLICY_KINDS:
-        raise PplkitError(f"[record] kind {kind!r} of {where} is unknown", f"use one of {', '.join(POLICY_KINDS)}")
-    from pplkit.record.recorder import check_counts
-
-    check_counts(recipe.record.get("episodes"), recipe.record.get("steps"), int(recipe.record.get("num_envs", 8)), recipe.seed)
     label = recipe.label_config()
     label.check()
     # cross-stage: a segment must fit in an episode, whose length is known before recording

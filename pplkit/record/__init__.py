@@ -1,10 +1,10 @@
 """Stage 2, record: episodes of behaviour policies, every step tagged with its policy and exact log-prob.
 
 * Entry point: :func:`pplkit.record.recorder.record_rollouts` (``pplkit record``).
-* Config: its keyword arguments (``episodes`` or ``steps``, ``seed``, ``num_envs``,
-  ``max_episode_steps``, ``compression``) and the :class:`~pplkit.record.recorder.Behaviour`
-  list, usually from :func:`~pplkit.record.recorder.zoo_behaviours` (a policy zoo of
-  :mod:`pplkit.oracle`).
+* Config: :class:`pplkit.record.config.RecordConfig` (every option of ``pplkit record`` and of
+  a recipe's ``[record]``); :func:`~pplkit.record.config.resolve_behaviours` turns its policy
+  keys into the :class:`~pplkit.record.recorder.Behaviour` list (a policy zoo of
+  :mod:`pplkit.oracle`, or ``random``/``scripted`` without one).
 * Output: a rollouts file (schema v1, ``kind = "rollouts"``), read back as
   :class:`pplkit.storage.rollouts.Rollouts`; the call returns a
   :class:`~pplkit.record.recorder.RecordResult`.
@@ -13,6 +13,7 @@ Modules: :mod:`~pplkit.record.recorder` (the batched stepping loop, seeding, ass
 file), :mod:`~pplkit.record.policies` (one class per behaviour kind, with its log-density),
 :mod:`~pplkit.record.numpy_actor` (the SAC actor's forward in numpy),
 :mod:`~pplkit.record.journal` (the crash-safe per-episode journal behind ``--resume``),
+:mod:`~pplkit.record.config` (the options and the behaviours they name),
 :mod:`~pplkit.record.sim_state` (a MuJoCo step's simulator state: capture and exact restore).
 Record never imports :mod:`pplkit.label`: labels are made from the file, not the loop.
 """
