@@ -114,7 +114,7 @@ def train(
 
     Example: pplkit oracle train --task drawer-open-v3 --demos scripted:20 --steps 100000 --eval-every 1000 --out runs/drawer
     """
-    from pplkit.oracle.train import load_config_file, normalize_options, train_oracle
+    from pplkit.oracle.train import train_options, train_oracle
 
     if task is not None and env is not None:
         raise PplkitError("both --task and --env given", "pass one of them")
@@ -124,33 +124,19 @@ def train(
         if describe_env(task).source != "metaworld":
             raise PplkitError(f"--task {task!r} is not a Meta-World v3 task", f"use --env {task} for Gymnasium ids")
     given = dict(options or {})
-    merged: dict[str, Any] = load_config_file(config) if config is not None else {}
     if task is not None or env is not None:
         given["env"] = task if task is not None else env
-    merged.update(normalize_options(given, where="the command line", flags=True))
-    options = merged
+    cfg, steps = train_options(given, config, resume=resume)
     where = ["--task", task] if task is not None else (["--env", env] if env is not None else [])
     command = command_line(["pplkit", "oracle", "train"], TrainConfig, given, before=where,
                            after=(["--config", str(config)] if config is not None else []) + ["--out", str(out)]
                            + (["--resume"] if resume else []) + (["--force"] if force else []))
-    if resume:
-        extra = sorted(k for k in options if k != "steps")
-        if extra:
-            raise PplkitError(f"--resume uses the run's stored options; got {', '.join('--' + k.replace('_', '-') for k in extra)}",
-                              "pass only --out, --resume and optionally a larger --steps")
-        cfg = None
-    else:
-        if "env" not in options:
-            raise PplkitError("no environment given", "pass --task META_WORLD_TASK or --env GYM_ID")
-        if "steps" not in options:
-            raise PplkitError("no step budget given", "pass --steps N, e.g. --steps 100000")
-        cfg = TrainConfig(**options)
     reporter = RichTrainReporter()
     on_interrupt(f"the last resume checkpoint (every --checkpoint-every steps) and the checkpoints are kept in {out}",
                  ["oracle", "train", "--resume", "--out", str(out)]
-                 + (["--steps", str(options["steps"])] if resume and options.get("steps") else []))
+                 + (["--steps", str(steps)] if resume and steps else []))
     try:
-        zoo = train_oracle(cfg, out, resume=resume, force=force, steps=options.get("steps"), reporter=reporter, command=command)
+        zoo = train_oracle(cfg, out, resume=resume, force=force, steps=steps, reporter=reporter, command=command)
     finally:
         reporter.stop()
     console.print(_zoo_table(zoo, f"zoo {zoo.folder} ({zoo.meta.get('train_steps_done')} steps, {zoo.meta.get('wall_time_s')} s)"))

@@ -144,3 +144,17 @@ def test_record_options_come_from_record_config_on_the_command_line_and_in_recip
         result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
         assert result.exit_code == 2 and result.output.startswith(message), result.output
     assert not (tmp_path / "r.h5").exists() and not (tmp_path / "out").exists()
+
+
+def test_train_options_layer_the_command_line_over_the_config_file_and_resume_keeps_the_run(tmp_path):
+    from pplkit.oracle.train import train_options
+
+    path = tmp_path / "oracle.toml"
+    path.write_text('task = "Pendulum-v1"\nsteps = 5000\nlr = 0.001\n')
+    config, steps = train_options({"steps": 100}, path)
+    assert (config.env, config.steps, config.lr, steps) == ("Pendulum-v1", 100, 0.001, 100)
+    assert train_options({"steps": 700}, None, resume=True) == (None, 700)
+    with pytest.raises(PplkitError, match="--resume uses the run's stored options; got --lr"):
+        train_options({"lr": 0.1}, None, resume=True)
+    with pytest.raises(PplkitError, match="no step budget given"):
+        train_options({"env": "Pendulum-v1"})

@@ -235,6 +235,29 @@ def load_config_file(path: Path) -> dict[str, Any]:
     return normalize_options(data, where=str(path))
 
 
+def train_options(given: dict[str, Any], config_file: Path | None = None, *, resume: bool = False,
+                  where: str = "the command line") -> tuple[TrainConfig | None, int | None]:
+    """The config of a training from the command line's ``given`` options over a TOML ``config_file``.
+
+    Options given on the command line win over the file's. A resumed run keeps its stored
+    options: only ``steps`` (a new, larger total) may be given, and the config is ``None``.
+    Returns the config and the step budget; raises :class:`PplkitError` (nothing written).
+    """
+    options: dict[str, Any] = load_config_file(config_file) if config_file is not None else {}
+    options.update(normalize_options(given, where=where, flags=True))
+    if resume:
+        extra = sorted(k for k in options if k != "steps")
+        if extra:
+            raise PplkitError(f"--resume uses the run's stored options; got {', '.join('--' + k.replace('_', '-') for k in extra)}",
+                              "pass only --out, --resume and optionally a larger --steps")
+        return None, options.get("steps")
+    if "env" not in options:
+        raise PplkitError("no environment given", "pass --task META_WORLD_TASK or --env GYM_ID")
+    if "steps" not in options:
+        raise PplkitError("no step budget given", "pass --steps N, e.g. --steps 100000")
+    return TrainConfig(**options), int(options["steps"])
+
+
 def validate_config(config: TrainConfig) -> tuple[EnvDescription, tuple[float, ...]]:
     """Check a config; returns the env description and the milestones. Raises PplkitError."""
     check_options(config)  # types are the caller's; ranges and choices as declared on TrainConfig
