@@ -17,6 +17,15 @@ times one batch (median of ``--reps``), warm page cache unless said:
   this run;
 * ``ds.torch_loader(256)`` over the lazy dataset with 0, 1 and 2 DataLoader workers: batches/s.
 
+Images (``--images-only`` runs just this part, ``--no-images`` skips it): a second synthetic
+dataset with a 64 × 64 frame of every step (``--image-episodes`` × 500 steps, smooth synthetic
+pictures: a gradient and a moving square, gzip-compressible like renders, not noise), written
+as an images file and carried by ``export hdf5 --images``; a batch of
+:data:`B_IMAGES` pairs × 64 steps (2·32·64 frames, 48 MiB) timed against numpy fancy indexing
+of the same frames in RAM: ``sample(fields=("image",))`` in RAM and lazily (one gzip chunk per
+frame, decoded per batch), every key in both modes, and one h5py slice per segment of the
+frames (the naive reader). Bytes per frame on disk are printed too.
+
 Bars (benchmarks/README.md, "Speed bars"): in-RAM ``sample`` within 3× of numpy; lazy
 ``sample`` (every key) within 3× of numpy and never slower than one h5py slice per segment;
 2 workers faster than 1; ≥ 20× faster than Minari. Also reported: the resident memory each
@@ -41,6 +50,7 @@ from pathlib import Path
 import numpy as np
 
 B, L = 256, 64
+B_IMAGES, SIZE = 32, 64
 
 
 def rss_mb() -> float:
@@ -83,8 +93,13 @@ def main() -> int:
     parser.add_argument("--cold-reps", type=int, default=10)
     parser.add_argument("--loader-batches", type=int, default=40)
     parser.add_argument("--loader-rounds", type=int, default=5)
+    parser.add_argument("--images-only", action="store_true", help="only the image batches")
+    parser.add_argument("--no-images", action="store_true", help="skip the image batches")
+    parser.add_argument("--image-episodes", type=int, default=None, help="episodes of 500 steps with frames (default 20; --quick 8)")
     args = parser.parse_args()
     episodes, segments = (50, 5_000) if args.quick else (200, 20_000)
+    if args.images_only:
+        return images_bench(args)
 
     import h5py
 
@@ -225,7 +240,112 @@ def main() -> int:
             print(f"bar: ≥ 20× faster than Minari — not measured ({minari_note})")
         lazy.close()
         lazy_gz.close()
+    if not args.no_images:
+        print()
+        ok &= images_bench(args) == 0
     return 0 if ok else 1
+
+
+def synthetic_frames(T: int, size: int = SIZE, block: int = 1024) -> object:
+    """An array source of ``T`` smooth ``(size, size, 3)`` uint8 frames: a gradient and a square that moves with t."""
+    from pplkit.storage.h5 import ArraySource
+
+    y, x = np.mgrid[0:size, 0:size]
+    background = np.stack([x * 255 // size, y * 255 // size, np.full_like(x, 96)], axis=-1).astype(np.uint8)
+
+    def blocks() -> object:
+        for lo in range(0, T, block):
+            n = min(block, T - lo)
+            out = np.repeat(background[None], n, axis=0)
+            for i in range(n):
+                t = lo + i
+                cy, cx = (t * 3) % (size - 12), (t * 7) % (size - 12)
+                out[i, cy:cy + 12, cx:cx + 12] = (255, (t * 5) % 256, 32)
+            yield out
+
+    return ArraySource((T, size, size, 3), np.uint8, blocks)
+
+
+def images_bench(args: argparse.Namespace) -> int:
+    """The image part of the benchmark (see the module docstring); returns 0."""
+    import h5py
+
+    import pplkit
+    from pplkit.export import export_hdf5
+    from pplkit.storage.images import Frames, write_images
+    from pplkit.storage.labels import write_labels
+    from pplkit.storage.rollouts import write_rollouts
+    from tests.fixtures_dataset import synthetic_labels, synthetic_rollouts
+
+    episodes = args.image_episodes or (8 if args.quick else 20)
+    segments = episodes * 100
+    with tempfile.TemporaryDirectory(prefix="bench_load_images_") as tmp:
+        folder = Path(tmp)
+        t0 = time.perf_counter()
+        r = synthetic_rollouts("button-press-v3", lengths=(500,) * episodes, seed=0)
+        rsha = write_rollouts(folder / "rollouts.h5", r)
+        provenance = {"rollouts": {"path": str(folder / "rollouts.h5"), "content_sha256": rsha}}
+        lb = synthetic_labels(r, length=L, n_segments=segments, pairing="sparse", provenance=provenance)
+        write_labels(folder / "labels.h5", lb)
+        T = r.n_steps
+        frames = Frames(synthetic_frames(T), np.arange(T, dtype=np.int64),
+                        {"size": SIZE, "camera": "synthetic", "fast": True, "backend": "none", "mujoco_version": ""},
+                        {"path": str(folder / "rollouts.h5"), "content_sha256": rsha, "n_steps": T,
+                         "n_episodes": r.n_episodes})
+        write_images(folder / "images.h5", frames)
+        path = folder / "dataset.h5"
+        export_hdf5(folder / "labels.h5", path, images=folder / "images.h5")
+        with h5py.File(path, "r") as f:
+            frame_bytes = f["frames/image"].id.get_storage_size() / T
+            in_ram = f["frames/image"][()]  # the reference's frames, in RAM
+        print(f"images: {episodes} episodes × 500 steps with a {SIZE}×{SIZE} frame each ({T} frames, "
+              f"{in_ram.nbytes / 2**20:.0f} MiB decoded), {segments} segments of {L}, {lb.n_pairs} pairs; "
+              f"frames/image on disk {frame_bytes:.0f} bytes/frame (gzip, one frame per chunk; raw {SIZE * SIZE * 3}); "
+              f"built in {time.perf_counter() - t0:.1f} s")
+        rng = np.random.default_rng(0)
+        step_index, pair_a, pair_b = lb.segment_step_index, lb.pair_a, lb.pair_b
+
+        def numpy_batch() -> object:
+            p = rng.integers(0, len(pair_a), size=B_IMAGES)
+            ra = step_index[pair_a[p]][:, None] + np.arange(L)
+            rb = step_index[pair_b[p]][:, None] + np.arange(L)
+            return in_ram[ra], in_ram[rb]
+
+        gc.collect()
+        base = rss_mb()
+        lazy = pplkit.load(path, lazy=True)
+        lazy.sample(B_IMAGES, 0)
+        lazy_mb = rss_mb() - base
+        ram = pplkit.load(path)
+        ram_mb = rss_mb() - base - lazy_mb
+        reps = max(5, args.reps // 3)
+        rows = {}
+        rows["numpy fancy indexing of frames, in RAM (reference)"] = timeit(numpy_batch, reps)
+        rows["pplkit.load(path).sample, in RAM, image"] = timeit(lambda: ram.sample(B_IMAGES, rng, fields="image"), reps)
+        rows["pplkit.load(path).sample, in RAM, every key"] = timeit(lambda: ram.sample(B_IMAGES, rng), reps)
+        rows["pplkit lazy sample, image"] = timeit(lambda: lazy.sample(B_IMAGES, rng, fields="image"), reps)
+        rows["pplkit lazy sample, every key"] = timeit(lambda: lazy.sample(B_IMAGES, rng), reps)
+        with h5py.File(path, "r") as f:
+            d_img = f["frames/image"]
+
+            def h5py_per_segment() -> object:
+                p = rng.integers(0, len(pair_a), size=B_IMAGES)
+                starts = step_index[np.concatenate([pair_a[p], pair_b[p]])]  # frame row = step row here
+                return [d_img[s:s + L] for s in starts.tolist()]
+
+            rows["h5py, one slice of frames per segment"] = timeit(h5py_per_segment, reps)
+        ref = rows["numpy fancy indexing of frames, in RAM (reference)"]
+        payload = 2 * B_IMAGES * L * SIZE * SIZE * 3
+        print(f"\nbatch of {B_IMAGES} pairs × {L} steps of {SIZE}×{SIZE} images ({payload / 2**20:.0f} MiB of image_a/image_b), "
+              f"warm page cache (median of {reps} runs)")
+        print(f"{'reader':<52} {'ms / batch':>11} {'× numpy':>9} {'frames/s':>11}")
+        for name, seconds in rows.items():
+            print(f"{name:<52} {seconds * 1e3:>11.2f} {seconds / ref:>9.2f} {2 * B_IMAGES * L / seconds:>11.0f}")
+        print(f"resident memory added: lazy {lazy_mb:.0f} MiB, in RAM {ram_mb:.0f} MiB (frames decoded: "
+              f"{in_ram.nbytes / 2**20:.0f} MiB; file {path.stat().st_size / 2**20:.0f} MiB)")
+        lazy.close()
+        ram.close()
+    return 0
 
 
 def drop_page_cache(path: Path) -> None:

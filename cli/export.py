@@ -26,6 +26,8 @@ ROLLOUTS_HELP = "Rollouts file to use instead of the one named in the labels' pr
 ORACLE_HELP = ("Oracle for reference episodes the rollouts lack: a zoo folder, its zoo.json, or a SAC checkpoint zip "
                "(a checkpoint named in the labels' provenance is never opened).")
 ORACLE_POLICY_HELP = "Zoo entry to use as the oracle (id or alias)."
+IMAGES_HELP = ("Images file (pplkit render) of the labels' rollouts whose frames to carry (checked by content checksum; "
+               "default: the rollouts' own frames, if they have any).")
 
 
 OUT_OPTION_HELP = "The output, as for the OUT argument (every command names its output with --out / -o)."
@@ -62,12 +64,16 @@ def hdf5(
     compression: str = typer.Option("none", "--compression", help="none, gzip or lzf."),
     oracle: Path | None = typer.Option(None, "--oracle", help=ORACLE_HELP),
     oracle_policy: str = typer.Option("oracle", "--oracle-policy", help=ORACLE_POLICY_HELP),
+    images: Path | None = typer.Option(None, "--images", help=IMAGES_HELP),
 ) -> None:
     """One self-contained dataset file: flat steps, segments, pairs, labels, scores, policy labels, spaces, env, provenance.
 
-    Readable by pplkit.load(path) or by h5py alone (docs/SCHEMA.md).
+    With frames (--images, or rollouts recorded with --render) it carries frames/* too, and
+    pplkit.load batches gain image_a/image_b. Readable by pplkit.load(path) or by h5py alone (docs/SCHEMA.md).
 
     Example: pplkit export hdf5 labels.h5 --out dataset.h5 --reference-episodes 10 --oracle zoo/
+
+    Example: pplkit export hdf5 labels.h5 --out dataset.h5 --images images.h5
     """
     from pplkit.export.hdf5 import export_hdf5
 
@@ -77,9 +83,10 @@ def hdf5(
         raise PplkitError(f"unknown compression {compression!r}", "use none, gzip or lzf")
     with console.status("exporting dataset…"):
         res = export_hdf5(labels, out, rollouts=rollouts, reference_episodes=reference_episodes,
-                          reference_seed=reference_seed, compression=comp, oracle=oracle, oracle_policy=oracle_policy)
+                          reference_seed=reference_seed, compression=comp, oracle=oracle, oracle_policy=oracle_policy,
+                          images=images)
     _print(res, {"pairs": res.pairs, "segments": res.segments, "steps": res.details["steps"],
-                 "episodes": res.details["episodes"], "ref_min_score": res.details["ref_min_score"],
+                 "episodes": res.details["episodes"], "frames": res.details["frames"], "ref_min_score": res.details["ref_min_score"],
                  "ref_max_score": res.details["ref_max_score"], "content_sha256": res.details["content_sha256"]})
 
 
@@ -94,20 +101,30 @@ def minari(
     reference_seed: int = typer.Option(0, "--reference-seed", help="Seed of the reference episodes."),
     oracle: Path | None = typer.Option(None, "--oracle", help=ORACLE_HELP),
     oracle_policy: str = typer.Option("oracle", "--oracle-policy", help=ORACLE_POLICY_HELP),
+    images: Path | None = typer.Option(
+        None, "--images", help=IMAGES_HELP + " Observations become Dict(state, image); needs a frame of every step."),
+    jpeg: bool = typer.Option(
+        True, "--jpeg/--no-jpeg", help="With images: Minari's default JPEG encoding (lossy, small), or raw frames "
+                                       "(exact, 12 KiB a 64×64 frame; needs minari 0.5.4)."),
 ) -> None:
     """A Minari dataset (HDF5 backend) of the episodes, policy labels in its infos; pairs in a sidecar file.
 
-    Needs pplkit\\[minari]. Load it with minari.load_dataset(DATASET_ID).
+    Needs pplkit\\[minari]. Load it with minari.load_dataset(DATASET_ID). With frames, observations
+    are Dict(state=Box, image=Box(0, 255, (H, W, 3), uint8)), N + 1 per episode (Minari stores images as JPEG).
 
     Example: pplkit export minari labels.h5 pplkit/pendulum/mixed-v0 --root ./minari
+
+    Example: pplkit export minari labels.h5 pplkit/button-press/images-v0 --images images.h5
     """
     from pplkit.export.minari import export_minari
 
     with console.status("exporting Minari dataset…"):
         res = export_minari(labels, dataset_id, root=root, rollouts=rollouts, force=force,
                             reference_episodes=reference_episodes, reference_seed=reference_seed,
-                            oracle=oracle, oracle_policy=oracle_policy)
-    _print(res, {"dataset id": dataset_id, "episodes": res.details["episodes"], "pairs": res.pairs,
+                            oracle=oracle, oracle_policy=oracle_policy, images=images, jpeg=jpeg)
+    images_text = "—" if res.details["images"] is None else "{}×{} (Dict observations state, image; {})".format(
+        *res.details["images"], "JPEG" if jpeg else "raw")
+    _print(res, {"dataset id": dataset_id, "episodes": res.details["episodes"], "images": images_text, "pairs": res.pairs,
                  "segments": res.segments, "preference sidecar": res.details["sidecar"]})
 
 
@@ -121,19 +138,26 @@ def cpl(
         "pairs", "--layout", help="pairs: a-halves then b-halves, key 'label' (CPL mode comparison); "
                                   "segments: distinct segments and score keys (CPL mode rank)."),
     compress: bool = typer.Option(False, "--compress", help="np.savez_compressed (smaller, slower)."),
+    images: Path | None = typer.Option(
+        None, "--images", help=IMAGES_HELP + " obs becomes CPL's image obs (N, L, 3, H, W) uint8; state_obs keeps the states."),
 ) -> None:
     """CPL's segment npz: obs (N,L,D), action (N,L,A), reward (N,L), label and score_<model> keys.
 
     With --layout pairs, CPL's comparison mode (label_key: label) reproduces pplkit's labels exactly.
     Also writes OUT with suffix .yaml: the CPL dataset_kwargs that match (capacity = pairs).
+    With frames, obs holds images as CPL's image datasets do: (N, L, 3, H, W) uint8, channels first.
 
     Example: pplkit export cpl labels.h5 --out cpl.npz
+
+    Example: pplkit export cpl labels.h5 --out cpl_img64.npz --images images.h5
     """
     from pplkit.export.cpl import export_cpl
 
     out = _output(out_arg, out_opt)
-    res = export_cpl(labels, out, rollouts=rollouts, layout=layout, compress=compress)
-    _print(res, {"layout": layout, "segments written": res.details["segments_written"], "pairs": res.pairs,
+    res = export_cpl(labels, out, rollouts=rollouts, layout=layout, compress=compress, images=images)
+    images_text = "—" if res.details["images"] is None else "{}×{} (obs N, L, 3, H, W)".format(*res.details["images"])
+    _print(res, {"layout": layout, "images": images_text, "segments written": res.details["segments_written"],
+                 "pairs": res.pairs,
                  "keys": ", ".join(res.details["keys"]),
                  "CPL config": f"{res.details['config']} (capacity {res.details['capacity']}, label_key "
                                f"{res.details['label_key']}: use these dataset_kwargs; another capacity pairs the wrong segments)"})

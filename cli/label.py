@@ -134,14 +134,33 @@ def plot(
     labels_path: Path = typer.Argument(..., help="A labels or dataset file."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for the PNG files."),
     bins: int = typer.Option(40, "--bins", help="Histogram bins."),
+    pair: list[int] = typer.Option(
+        [], "--pair", help="Instead of the histograms, a contact sheet of this pair (row of pairs/*): its segments' "
+                           "frames, titled with label, P(a≻b), scores and policies. Written to OUT/pair-N.png; repeatable."),
+    every: int = typer.Option(8, "--every", help="With --pair: show every k-th step of each segment."),
+    images: Path | None = typer.Option(
+        None, "--images", help="With --pair: the images file (pplkit render) of the labels' rollouts (default: the "
+                               "file's own frames, as in a dataset exported with --images)."),
 ) -> None:
-    """Draw per-policy score histograms (one panel per policy) and the score-model agreement.
+    """Draw per-policy score histograms (one panel per policy) and the score-model agreement; or, with --pair, contact sheets.
 
     Example: pplkit plot labels.h5 --out plots/
+
+    Example: pplkit plot dataset.h5 --pair 3 --every 8 --out plots/
     """
     if bins < 1:
         raise PplkitError(f"--bins {bins} must be at least 1", "pass e.g. --bins 40")
+    if (images is not None or every != 8) and not pair:
+        raise PplkitError("--images and --every only go with --pair", "pass --pair N to draw a pair's frames")
     check_output_folder(out)  # before reading the labels file
+    if pair:
+        from pplkit.label.contact_sheet import pair_frames, write_contact_sheet
+
+        sheets = [pair_frames(labels_path, p, every=every, images=images) for p in pair]  # all checked before writing
+        out.mkdir(exist_ok=True)
+        for pf in sheets:
+            out_console.print(f"wrote {write_contact_sheet(pf, out / f'pair-{pf.pair}.png')}")
+        return
     labels = read_labels(labels_path)
     for path in plot_labels(labels, out, bins=bins):
         out_console.print(f"wrote {path}")

@@ -15,6 +15,15 @@ uncompressed array is memory-mapped read-only, so a batch reads only the pages i
 touch; a compressed one is read window by window in file order through HDF5's chunk cache.
 ``fields`` restricts a batch to the per-step arrays a learner uses (the rest is never read).
 
+A file with rendered frames (``frames/*``, ``pplkit export hdf5 --images``) adds
+``image_a``/``image_b (B, L, H, W, 3) uint8`` to batches (field ``image``). In RAM the
+frames are decoded once when the file is loaded (F·H·W·3 bytes); with ``lazy=True`` a batch
+reads only its ``2·B·L`` frames (one compressed HDF5 chunk each), keeping decoded frames in
+a bounded least-recently-used cache (its share of ``cache_bytes``). Segment ``k``'s frames
+are the ``L`` consecutive frame rows from the one showing its first step (found once, when
+the file is loaded, by a binary search of ``frames/step_index``); a segment whose steps lack
+frames raises :class:`~pplkit.errors.PplkitError` when a batch asks for its images.
+
 Batches are dicts of numpy arrays (``B`` pairs, ``L`` steps), keys as in :data:`BATCH_KEYS`.
 Label convention: ``label = 1`` means segment ``a`` is preferred, ``0`` ``b``, ``0.5`` a tie;
 ``probability`` is P(a ≻ b) under the label model.
@@ -62,16 +71,20 @@ BATCH_KEYS: dict[str, tuple[str, str, str]] = {
     "label": ("(B,)", "float32", "1 = a preferred, 0 = b preferred, 0.5 = tie"),
     "probability": ("(B,)", "float64", "P(a preferred over b) under the label model"),
     "flip_probability": ("(B,)", "float64", "probability the label flips under score noise; only where stored"),
+    "image_a": ("(B, L, H, W, 3)", "uint8", "rendered RGB frame of each step's state s_t of segment a; only with frames"),
 }
 
 _STEP_FIELDS = {"obs": "steps/observations", "act": "steps/actions", "rew": "steps/rewards",
                 "success": "steps/success", "timestep": "steps/timestep"}
 _LABEL_FIELDS = {"log_prob": "policy_labels/log_prob", "dist_mean": "policy_labels/dist_mean",
                  "dist_log_std": "policy_labels/dist_log_std"}
+_IMAGE_FIELD = "image"
 # Arrays the lazy mode leaves on disk; everything else (per episode / segment / pair) is small.
-_ON_DISK_PREFIXES = ("steps/", "policy_labels/log_prob", "policy_labels/dist_")
+_ON_DISK_PREFIXES = ("steps/", "policy_labels/log_prob", "policy_labels/dist_", "frames/image")
+# Never in a batch, so never read by the loader (restoring/rendering states, Minari's s_T view).
+_NEVER_READ = ("steps/sim_state", "frames/final_image")
 # Batch fields: a field ``f`` gives keys ``f_a`` and ``f_b``; per-pair keys are always included.
-FIELDS: tuple[str, ...] = (*_STEP_FIELDS, *_LABEL_FIELDS)
+FIELDS: tuple[str, ...] = (*_STEP_FIELDS, *_LABEL_FIELDS, _IMAGE_FIELD)
 
 
 def _gather_windows_ram(array: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
@@ -110,8 +123,8 @@ class PreferenceDataset:
             except Exception as exc:  # noqa: BLE001 - damaged attribute storage
                 raise DatasetFileError(f"{self.path} is damaged ({type(exc).__name__}: {exc})", "re-create it") from exc
             disk_names = self._check_layout(f)
-        # steps/sim_state (for restoring and rendering steps, never in a batch) stays on disk in both modes.
-        small = [n for n in disk_names if n != "steps/sim_state" and (not self.lazy or not n.startswith(_ON_DISK_PREFIXES))]
+        # steps/sim_state and frames/final_image (never in a batch) stay on disk in both modes.
+        small = [n for n in disk_names if n not in _NEVER_READ and (not self.lazy or not n.startswith(_ON_DISK_PREFIXES))]
         arrays, attrs = read_arrays(self.path, kinds=("dataset",), names=small)
         self._arrays = arrays
         self.attrs = attrs
@@ -150,7 +163,8 @@ class PreferenceDataset:
         try:
             datasets = list_arrays(f)
             names = [n for n in datasets if spec_for(n) is not None]
-            missing = [s.name for s in specs_for_kind("dataset") if s.is_required("dataset") and "*" not in s.name and s.name not in datasets]
+            missing = [s.name for s in specs_for_kind("dataset")
+                       if s.is_required("dataset") and "*" not in s.name and s.name not in datasets]
             if missing:
                 raise DatasetFileError(f"{self.path} lacks required array {missing[0]}", "the file is damaged or incomplete; re-export it")
             if not any(n.startswith("scores/") for n in names):
@@ -203,11 +217,44 @@ class PreferenceDataset:
                 problem = f"{name} refers to policies that do not exist"
         if problem:
             raise DatasetFileError(f"{self.path}: {problem}", "the file is damaged; run pplkit validate")
+        self._segment_frame = self._check_frames(T, start, L) if self.has_images else None
         if self.label_score not in self.scores:
             raise DatasetFileError(f"{self.path}: label_score {self.label_score!r} has no scores/ array")
         if self.label_definitions > LABEL_DEFINITIONS:
             raise DatasetFileError(f"{self.path} has label definitions {self.label_definitions}; this pplkit knows up to "
                                    f"{LABEL_DEFINITIONS}", "upgrade pplkit")
+
+    def _check_frames(self, T: int, starts: np.ndarray, L: int) -> np.ndarray:
+        """Check ``frames/*`` against the steps; return each segment's first frame row (−1: not covered)."""
+        from pplkit.storage.images import segment_frame_rows
+
+        if "frames/step_index" not in self._shapes or "frames/image" not in self._shapes:
+            raise DatasetFileError(f"{self.path} has only one of frames/image and frames/step_index",
+                                   "the file is damaged or incomplete; re-export it")
+        index = np.asarray(self._arrays["frames/step_index"], dtype=np.int64)
+        problem = None
+        if index.size and (np.any(np.diff(index) <= 0) or index[0] < 0 or index[-1] >= T):
+            problem = f"frames/step_index is not strictly increasing inside 0..{T - 1}"
+        if problem is None and self.attrs.get("render") in (None, ""):
+            problem = "it has frames but no render attribute"
+        if problem:
+            raise DatasetFileError(f"{self.path}: {problem}", "the file is damaged; run pplkit validate")
+        return segment_frame_rows(index, starts, L)
+
+    @property
+    def has_images(self) -> bool:
+        """Whether the file has rendered frames (batches then hold ``image_a``/``image_b``)."""
+        return "frames/image" in self._shapes or "frames/step_index" in self._shapes
+
+    @property
+    def image_shape(self) -> tuple[int, int, int] | None:
+        """``(H, W, 3)`` of the frames, or ``None`` without frames."""
+        return tuple(self._shapes["frames/image"][1:]) if self.has_images else None  # type: ignore[return-value]
+
+    @property
+    def render(self) -> dict[str, Any] | None:
+        """How the frames were rendered (size, camera, backend, MuJoCo version …), or ``None`` without frames."""
+        return self._json_attr("render") if self.has_images else None
 
     # ---------------------------------------------------------------- disk access
     def _handle(self) -> h5py.File:
@@ -424,8 +471,9 @@ class PreferenceDataset:
     def get_batch(self, pairs: np.ndarray, fields: Iterable[str] | None = None) -> dict[str, np.ndarray]:
         """The batch of the given pair rows ``(B,)``: dict of arrays, keys in :data:`BATCH_KEYS`.
 
-        ``fields`` (names in :data:`FIELDS`, e.g. ``("obs", "act")``) limits the per-step and
-        policy-label keys to those; ``None`` gives all. Per-pair keys are always there.
+        ``fields`` (names in :data:`FIELDS`, e.g. ``("obs", "act")`` or ``("image",)``) limits the
+        per-step, policy-label and image keys to those; ``None`` gives all the file has (images
+        included where it has frames). Per-pair keys are always there.
         """
         wanted = self._fields(fields)
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1)
@@ -447,6 +495,17 @@ class PreferenceDataset:
                 if key in wanted:
                     both = self._windows(name, segments, 1)
                     batch[f"{key}_a"], batch[f"{key}_b"] = both[:B], both[B:]
+        if _IMAGE_FIELD in wanted and self._segment_frame is not None:
+            first = self._segment_frame[segments]
+            if B and first.min() < 0:
+                i = int(np.flatnonzero(first < 0)[0])
+                k = int(segments[i])
+                raise PplkitError(
+                    f"{self.path}: segment {k} (pair {int(pairs[i % B])}) has steps without rendered frames",
+                    "re-export with an images file that covers the labelled segments (pplkit export hdf5 --images), "
+                    "or ask for fields without 'image'")
+            both = self._windows("frames/image", first, L)
+            batch["image_a"], batch["image_b"] = both[:B], both[B:]
         batch["segment_a"], batch["segment_b"] = a, b
         policy = self._arrays["segments/policy"][segments]
         batch["policy_a"], batch["policy_b"] = policy[:B], policy[B:]
@@ -466,6 +525,9 @@ class PreferenceDataset:
         unknown = sorted(wanted - set(FIELDS))
         if unknown:
             raise PplkitError(f"unknown batch field {unknown[0]!r}", f"use some of {', '.join(FIELDS)}")
+        if _IMAGE_FIELD in wanted and not self.has_images:
+            raise PplkitError(f"{self.path} has no rendered frames, so batches have no images",
+                              "render the rollouts (pplkit render) and export with pplkit export hdf5 --images")
         return wanted
 
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
@@ -762,7 +824,10 @@ def load(path: Path | str, lazy: bool = False, cache_bytes: int = 64 << 20) -> P
 
     In RAM by default; ``lazy=True`` reads per-step arrays and policy labels from disk per
     batch (memory-mapped where the file is uncompressed; ``cache_bytes``: decoded chunks kept
-    per process for a compressed file, shared by its per-step and policy-label arrays). Raises
+    per process for a compressed file, shared by its per-step, policy-label and frame arrays).
+    A file with frames (``export hdf5 --images``) adds ``image_a``/``image_b (B, L, H, W, 3)
+    uint8`` to batches: decoded into RAM when opened, or with ``lazy=True`` only the frames a
+    batch needs. Raises
     :class:`~pplkit.errors.DatasetFileError` for anything that is not a valid dataset file.
     """
     return PreferenceDataset(path, lazy=lazy, cache_bytes=cache_bytes)

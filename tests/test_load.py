@@ -80,7 +80,9 @@ def test_round_trip_equals_the_source_arrays(exported, lazy):
     np.testing.assert_array_equal(ds[-1]["label"], files.labels.label[-1])
     with pytest.raises(IndexError):
         ds.get_batch(np.array([M]))
-    assert set(BATCH_KEYS) | {k[:-1] + "b" for k in BATCH_KEYS if k.endswith("_a")} == set(one)
+    # every key but the images (this file has no frames: tests/test_images_load.py)
+    keys = {k for k in BATCH_KEYS if not k.startswith("image_")}
+    assert keys | {k[:-1] + "b" for k in keys if k.endswith("_a")} == set(one)
     ds.close()
 
 

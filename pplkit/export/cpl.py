@@ -28,23 +28,87 @@ the ``dataset_kwargs`` that read it as written. ``capacity`` must be the number 
 wrong segments without an error (CPL's shipped configs set 2,500 or 10,000).
 ``segment_length: null`` keeps whole segments (a crop draws independent starts for the two
 segments of a pair).
+
+Images (``images=``, or the rollouts' own ``frames/*``): CPL's image datasets (its
+``scripts/render_metaworld_dataset.py``, read by the same ``FeedbackBuffer``) replace ``obs``
+with the rendered segments, ``obs (N, L, 3, H, W) uint8``, channels first (its image wrapper
+returns ``render(...).transpose(2, 0, 1)``), 64 × 64 in its configs. pplkit writes the same
+``obs``; the state observations stay beside it as ``state_obs (N, L, obs_dim) float32``,
+which CPL ignores. Every segment written must have frames. The image ``obs`` is gathered and
+written into the npz a block of segments at a time (:data:`IMAGE_BLOCK_SEGMENTS`), so memory
+holds one block of frames, not ``N · L`` of them (CPL itself loads the whole npz).
 """
 
 from __future__ import annotations
 
+import zipfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any, BinaryIO
 
 import numpy as np
 
 from pplkit.errors import PplkitError
+from pplkit.export.frames import export_frames, frames_origin, require_cover
 from pplkit.export.source import ExportResult, ExportSource, load_source
 from pplkit.storage.atomic import atomic_output, claim_output, refuse_output_onto_inputs
+from pplkit.storage.images import Frames
+from pplkit.storage.views import gather
 
 LAYOUTS = ("pairs", "segments")
+# Segments per block of the image obs written to the npz (64 steps of 64 x 64 frames: 50 MB).
+IMAGE_BLOCK_SEGMENTS = 64
 
 
-def cpl_arrays(src: ExportSource, layout: str = "pairs") -> dict[str, np.ndarray]:
-    """The npz arrays of :func:`export_cpl` (see the module docstring for the layouts)."""
+class SegmentImages:
+    """CPL's image ``obs (N, L, 3, H, W) uint8`` of ``N`` segments, produced a block of segments at a time."""
+
+    def __init__(self, frames: Frames, first_rows: np.ndarray, length: int, block_segments: int | None = None) -> None:
+        self.frames = frames
+        self.first_rows = np.asarray(first_rows, dtype=np.int64)
+        self.length = int(length)
+        self.block_segments = int(block_segments or IMAGE_BLOCK_SEGMENTS)
+        H, W = frames.size
+        self.shape = (len(self.first_rows), self.length, 3, H, W)
+        self.dtype = np.dtype(np.uint8)
+
+    def blocks(self) -> Iterator[np.ndarray]:
+        """``(n, L, 3, H, W)`` blocks, in segment order."""
+        for lo in range(0, len(self.first_rows), self.block_segments):
+            rows = self.first_rows[lo:lo + self.block_segments, None] + np.arange(self.length)
+            yield np.ascontiguousarray(gather(self.frames.image, rows).transpose(0, 1, 4, 2, 3))
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        out = np.concatenate(list(self.blocks())) if len(self.first_rows) else np.zeros(self.shape, np.uint8)
+        return out if dtype is None else out.astype(dtype)
+
+
+def save_npz(handle: BinaryIO, arrays: dict[str, Any], compress: bool = False) -> None:
+    """``np.savez`` (or ``savez_compressed``) of ``arrays``, writing a :class:`SegmentImages` block by block.
+
+    The file is what numpy writes: a zip (ZIP64) of ``<key>.npy`` members, read by ``np.load``.
+    """
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with zipfile.ZipFile(handle, mode="w", compression=method, allowZip64=True) as zf:
+        for key, value in arrays.items():
+            with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
+                if isinstance(value, SegmentImages):
+                    header = {"descr": np.lib.format.dtype_to_descr(value.dtype), "fortran_order": False,
+                              "shape": value.shape}
+                    np.lib.format.write_array_header_2_0(member, header)
+                    for block in value.blocks():
+                        member.write(block.tobytes())
+                else:
+                    np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+
+
+def cpl_arrays(src: ExportSource, layout: str = "pairs", frames: Frames | None = None,
+               frames_from: str = "the frames") -> dict[str, Any]:
+    """The npz arrays of :func:`export_cpl` (see the module docstring for the layouts).
+
+    With ``frames``, ``obs`` is CPL's image obs (a :class:`SegmentImages`, written block by
+    block) and ``state_obs`` the state observations; every written segment needs frames.
+    """
     lb, r = src.labels, src.rollouts
     if layout not in LAYOUTS:
         raise PplkitError(f"unknown CPL layout {layout!r}", f"use one of {', '.join(LAYOUTS)}")
@@ -55,11 +119,14 @@ def cpl_arrays(src: ExportSource, layout: str = "pairs") -> dict[str, np.ndarray
     else:
         segments = np.arange(lb.n_segments, dtype=np.int64)
     rows = src.segment_rows(segments)
-    arrays: dict[str, np.ndarray] = {
-        "obs": np.asarray(r.observations, dtype=np.float32)[rows],
+    arrays: dict[str, Any] = {}
+    if frames is not None:
+        arrays["obs"] = SegmentImages(frames, require_cover(frames, src, segments, origin=frames_from), src.length)
+    arrays.update({
+        ("state_obs" if frames is not None else "obs"): np.asarray(r.observations, dtype=np.float32)[rows],
         "action": np.asarray(r.actions, dtype=np.float32)[rows],
         "reward": np.asarray(r.rewards, dtype=np.float32)[rows],
-    }
+    })
     if layout == "pairs":
         label = np.asarray(lb.label, dtype=np.float32)
         arrays["label"] = np.concatenate([label, 1.0 - label]).astype(np.float32)
@@ -77,10 +144,12 @@ def config_path(out: Path | str) -> Path:
     return Path(out).with_suffix(".yaml")
 
 
-def cpl_config(npz: Path | str, layout: str, n_segments: int, label_key: str) -> str:
+def cpl_config(npz: Path | str, layout: str, n_segments: int, label_key: str,
+               images: tuple[int, int] | None = None) -> str:
     """CPL's ``dataset`` / ``dataset_kwargs`` for the npz written (YAML text).
 
     ``n_segments`` is N of the npz: ``capacity`` is N/2 pairs (``pairs``) or N (``segments``).
+    ``images``: (H, W) where ``obs`` holds images (comments name CPL's image settings).
     """
     capacity = n_segments // 2 if layout == "pairs" else n_segments
     mode = "comparison" if layout == "pairs" else "rank"
@@ -96,32 +165,40 @@ def cpl_config(npz: Path | str, layout: str, n_segments: int, label_key: str) ->
         "  segment_length: null  # whole segments: a crop draws different starts for the two segments\n"
         f"  label_key: {label_key}\n"
         f"  mode: {mode}\n"
+        + ("" if images is None else
+           f"# obs holds images (N, L, 3, {images[0]}, {images[1]}) uint8, as CPL's image datasets; its image configs\n"
+           "# (configs/mw_image_*) add processor: RandomCrop and network_kwargs.encoder_class: DrQv2Encoder.\n")
     )
 
 
 def export_cpl(labels: Path | str, out: Path | str, *, rollouts: Path | str | None = None, layout: str = "pairs",
-               compress: bool = False) -> ExportResult:
+               compress: bool = False, images: Path | str | None = None) -> ExportResult:
     """Write CPL's segment npz to ``out`` atomically (``compress``: ``np.savez_compressed``) and the
-    matching config fragment to :func:`config_path` (``details["config"]``)."""
+    matching config fragment to :func:`config_path` (``details["config"]``).
+
+    ``images``: an images file of the labels' rollouts (default: the rollouts' own frames, if
+    any): ``obs`` becomes CPL's image obs ``(N, L, 3, H, W) uint8`` (see the module docstring)."""
     yaml_path = config_path(out)
     if yaml_path == Path(out):
         raise PplkitError(f"output {out} ends in .yaml, the name of its CPL config", "name the npz OUT.npz")
-    refuse_output_onto_inputs(out, {"the labels file it reads": labels, "the rollouts file it reads": rollouts})
-    refuse_output_onto_inputs(yaml_path, {"the labels file it reads": labels, "the rollouts file it reads": rollouts})
+    inputs = {"the labels file it reads": labels, "the rollouts file it reads": rollouts, "the images file it reads": images}
+    refuse_output_onto_inputs(out, inputs)
+    refuse_output_onto_inputs(yaml_path, inputs)
     with claim_output(out):  # a second export of the same file fails now, not after the work
         src = load_source(labels, rollouts)
         refuse_output_onto_inputs(out, {"the rollouts file the labels were made from": src.rollouts_path})
-        arrays = cpl_arrays(src, layout)
+        frames, _ = export_frames(src, images)
+        arrays = cpl_arrays(src, layout, frames, frames_origin(src, images))
         n = int(arrays["obs"].shape[0])
         label_key = "label" if layout == "pairs" else f"score_{src.labels.label_score}"
-        text = cpl_config(out, layout, n, label_key)
-        save = np.savez_compressed if compress else np.savez
+        text = cpl_config(out, layout, n, label_key, None if frames is None else frames.size)
         with atomic_output(out) as tmp:
-            with open(tmp, "wb") as handle:  # a handle: np.savez would append ".npz" to a name
-                save(handle, **arrays)
+            with open(tmp, "wb") as handle:
+                save_npz(handle, arrays, compress)
         with atomic_output(yaml_path) as tmp:
             tmp.write_text(text)
     capacity = n // 2 if layout == "pairs" else n
     return ExportResult(Path(out), "cpl", src.labels.n_pairs if layout == "pairs" else 0, n,
                         {"layout": layout, "segments_written": n, "keys": sorted(arrays), "config": str(yaml_path),
-                         "capacity": capacity, "label_key": label_key})
+                         "capacity": capacity, "label_key": label_key,
+                         "images": None if frames is None else list(frames.size)})

@@ -23,6 +23,19 @@ then works wherever pplkit is installed.
 
 The dataset is built under a hidden temporary root beside the target and moved into place
 once complete, so a crash never leaves a half dataset under its id.
+
+With frames (``images=``, an ``images`` file of the labels' rollouts, or the rollouts' own
+``frames/*``) the observations become Minari's Dict observations: the observation space is
+``Dict(state=<the env's Box>, image=Box(0, 255, (H, W, 3), uint8))`` and each episode holds
+``observations/state (N+1, obs_dim)`` and ``observations/image (N+1, H, W, 3)``, entry ``t``
+the view of s_t and entry ``N`` the episode's final observation (``frames/final_image``).
+That needs a frame of every step (``pplkit render`` without a labels file, or ``record
+--render``); frames of the labelled segments only are refused. Minari 0.5 stores an image
+space (uint8, 0–255, at least 32 × 32) JPEG-encoded and decodes it when loading, so the
+pixels Minari returns differ from ``frames/image`` by JPEG's error; the HDF5 export keeps
+them exact, and so does ``jpeg=False`` (``--no-jpeg``, Minari 0.5.4's ``jpeg_encoding=False``:
+raw uint8 arrays, about 4× larger). Episodes go to Minari one at a time (memory: one
+episode's frames).
 """
 
 from __future__ import annotations
@@ -41,9 +54,11 @@ import numpy as np
 
 from pplkit.envs import METAWORLD_ENTRY_POINT, EnvDescription
 from pplkit.errors import PplkitError
+from pplkit.export.frames import export_frames, frames_origin
 from pplkit.export.reference import source_reference_scores
 from pplkit.export.source import ExportResult, load_source
 from pplkit.storage.atomic import output_lock
+from pplkit.storage.images import Frames
 from pplkit.storage.labels import write_labels
 from pplkit.storage.rollouts import Rollouts
 
@@ -104,13 +119,37 @@ def env_spec(desc: EnvDescription) -> Any:
     )
 
 
-def episode_buffers(r: Rollouts) -> list[Any]:
-    """One Minari ``EpisodeBuffer`` per recorded episode, policy labels in its infos."""
+def episode_buffers(r: Rollouts, frames: Frames | None = None) -> list[Any]:
+    """One Minari ``EpisodeBuffer`` per recorded episode, policy labels in its infos (see :func:`iter_episode_buffers`)."""
+    return list(iter_episode_buffers(r, frames))
+
+
+def image_observation_space(r: Rollouts, frames: Frames) -> Any:
+    """``Dict(state=<observation space>, image=Box(0, 255, (H, W, 3), uint8))``."""
+    import gymnasium as gym
+
+    H, W = frames.size
+    return gym.spaces.Dict({"state": r.observation_space,
+                            "image": gym.spaces.Box(0, 255, (H, W, 3), dtype=np.uint8)})
+
+
+def check_frames_cover_every_step(frames: Frames, r: Rollouts, origin: str) -> None:
+    """Minari's observations are every step's: refuse frames of only some steps, or without final views."""
+    if frames.n_frames != r.n_steps or frames.final_image is None:
+        what = (f"frames of {frames.n_frames} of the {r.n_steps} steps" if frames.n_frames != r.n_steps
+                else "no frames/final_image (the view of each episode's final observation)")
+        raise PplkitError(f"{origin} has {what}; Minari's image observations need every step's frame and each "
+                          "episode's final one",
+                          "render every step (pplkit render ROLLOUTS --out IMAGES, without a labels file)")
+
+
+def iter_episode_buffers(r: Rollouts, frames: Frames | None = None) -> Any:
+    """Minari ``EpisodeBuffer`` s, one episode at a time; with ``frames`` (a frame of every step)
+    Dict observations ``{"state", "image"}`` of N + 1 entries (the last ``frames/final_image``)."""
     from minari.data_collector import EpisodeBuffer
 
     ids = np.array(r.policy_ids(), dtype=str)
     act_dim = r.actions.shape[1]
-    buffers = []
     for e in range(r.n_episodes):
         sl = r.episode_slice(e)
         n = sl.stop - sl.start
@@ -125,17 +164,20 @@ def episode_buffers(r: Rollouts) -> list[Any]:
             "success": np.concatenate([[False], r.success[sl]]).astype(bool)[:, None],
         }
         seed = int(r.episode_seed[e])
-        buffers.append(EpisodeBuffer(
+        observations: Any = np.concatenate([r.observations[sl], r.final_observation[e][None]]).astype(np.float32)
+        if frames is not None:  # frames cover every step, in step order: frame row = step row
+            image = np.concatenate([np.asarray(frames.image[sl.start:sl.stop]), np.asarray(frames.final_image[e])[None]])
+            observations = {"state": observations, "image": image.astype(np.uint8, copy=False)}
+        yield EpisodeBuffer(
             id=e,
             seed=seed if seed >= 0 else None,
-            observations=np.concatenate([r.observations[sl], r.final_observation[e][None]]).astype(np.float32),
+            observations=observations,
             actions=np.asarray(r.actions[sl], dtype=np.float32),
             rewards=np.asarray(r.rewards[sl], dtype=np.float64),
             terminations=np.asarray(r.terminations[sl], dtype=bool),
             truncations=np.asarray(r.truncations[sl], dtype=bool),
             infos=infos,
-        ))
-    return buffers
+        )
 
 
 @contextlib.contextmanager
@@ -188,16 +230,34 @@ def export_minari(
     reference_seed: int = 0,
     oracle: Path | str | None = None,
     oracle_policy: str = "oracle",
+    images: Path | str | None = None,
+    jpeg: bool = True,
 ) -> ExportResult:
     """Write Minari dataset ``dataset_id`` under ``root`` and its preference sidecar.
 
     ``oracle`` (a zoo folder or checkpoint zip) is what oracle reference episodes use, as
-    for :func:`pplkit.export.hdf5.export_hdf5`."""
+    for :func:`pplkit.export.hdf5.export_hdf5`. ``images``: an images file of the labels'
+    rollouts with a frame of every step (default: the rollouts' own frames, if any): the
+    observations become ``Dict(state, image)`` (see the module docstring). ``jpeg=False``
+    stores the frames raw (Minari 0.5.4's ``jpeg_encoding=False``): exact, and larger."""
     check_dataset_id(dataset_id)
     root_path = datasets_root(root)
     minari = import_minari()
     src = load_source(labels, rollouts)
     r, lb = src.rollouts, src.labels
+    frames, _ = export_frames(src, images)
+    observation_space = r.observation_space
+    encoding: dict[str, Any] = {}
+    if frames is not None:
+        check_frames_cover_every_step(frames, r, frames_origin(src, images))
+        observation_space = image_observation_space(r, frames)
+        if not jpeg:
+            import inspect
+
+            if "jpeg_encoding" not in inspect.signature(minari.create_dataset_from_buffers).parameters:
+                raise PplkitError(f"minari {minari.__version__} always stores images JPEG-encoded",
+                                  "install minari 0.5.4 or later for --no-jpeg, or keep JPEG")
+            encoding["jpeg_encoding"] = False
     ref = source_reference_scores(
         src, episodes=reference_episodes, seed=reference_seed, oracle=oracle, oracle_policy=oracle_policy
     )
@@ -226,15 +286,16 @@ def export_minari(
                 warnings.simplefilter("ignore")  # Minari warns about every unset optional metadata field
                 minari.create_dataset_from_buffers(
                     dataset_id,
-                    buffer=episode_buffers(r),
+                    buffer=iter_episode_buffers(r, frames),  # one episode in memory at a time
                     env=env_spec(r.env),
-                    observation_space=r.observation_space,
+                    observation_space=observation_space,
                     action_space=r.action_space,
                     algorithm_name="pplkit record",
                     description=(f"pplkit export of {src.labels_path.name}: {r.n_episodes} episodes of "
                                  f"{len(r.policies)} behaviour policies; preference pairs in {SIDECAR}"),
                     data_format="hdf5",
                     **score_kwargs,
+                    **encoding,
                 )
             side = dataclasses.replace(lb, provenance={
                 **lb.provenance,
@@ -249,4 +310,5 @@ def export_minari(
         finally:
             shutil.rmtree(tmp_root, ignore_errors=True)
     return ExportResult(final, "minari", lb.n_pairs, lb.n_segments,
-                        {"dataset_id": dataset_id, "root": str(root_path), "episodes": r.n_episodes, "sidecar": str(final / SIDECAR)})
+                        {"dataset_id": dataset_id, "root": str(root_path), "episodes": r.n_episodes, "sidecar": str(final / SIDECAR),
+                         "images": None if frames is None else list(frames.size)})

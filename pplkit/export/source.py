@@ -115,7 +115,8 @@ def read_verified_rollouts(path: Path, expected_sha256: str | None, labels_path:
 
     ``lazy``: per-step arrays stay on disk (hashed in blocks); see :func:`read_rollouts`.
     """
-    arrays, attrs = read_arrays(path, kinds=("rollouts",), lazy=("steps/",) if lazy else ())
+    # frames (record --render) are only hashed here: always on disk, read block by block
+    arrays, attrs = read_arrays(path, kinds=("rollouts",), lazy=("steps/", "frames/") if lazy else ("frames/",))
     try:
         return _verified(path, arrays, attrs, expected_sha256, labels_path)
     finally:  # hashing opened the file: close it (views reopen on the next read), also on an error

@@ -120,6 +120,26 @@ class Frames:
                    arrays.get("frames/final_image"))
 
 
+def segment_frame_rows(step_index: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
+    """Frame row of the first step of each segment, ``-1`` where a step of the segment has no frame.
+
+    ``step_index (F,)``: strictly increasing step rows with frames; ``starts (K,)``: step row
+    of each segment's first step; segments are ``length`` consecutive steps. Because
+    ``step_index`` strictly increases, a segment is covered exactly when its first and last
+    steps are ``length − 1`` frame rows apart, so its frames are rows ``r … r + length − 1``.
+    """
+    index = np.asarray(step_index, dtype=np.int64)
+    starts = np.asarray(starts, dtype=np.int64)
+    F = len(index)
+    if F == 0:
+        return np.full(starts.shape, -1, dtype=np.int64)
+    first = np.searchsorted(index, starts)
+    last = first + int(length) - 1
+    ok = (last < F) & (first < F)
+    ok[ok] &= (index[first[ok]] == starts[ok]) & (index[last[ok]] == starts[ok] + int(length) - 1)
+    return np.where(ok, first, -1).astype(np.int64)
+
+
 def check_frames(frames: Frames, n_steps: int | None = None) -> list[str]:
     """Problems of ``frames`` (empty if consistent); ``n_steps``: T of the steps they index."""
     problems = []
@@ -203,4 +223,4 @@ def read_images(path: Path | str, *, lazy: bool = True) -> Frames:
     return frames
 
 
-__all__ = ["FRAME_KEYS", "Frames", "check_frames", "read_frames", "read_images", "write_images"]
+__all__ = ["FRAME_KEYS", "Frames", "check_frames", "read_frames", "read_images", "segment_frame_rows", "write_images"]

@@ -259,8 +259,13 @@ def write_labels(path: Path | str, labels: Labels, *, compression: str | None = 
 def read_labels(path: Path | str) -> Labels:
     """Read a labels (or dataset) file into memory; raises :class:`DatasetFileError` if bad."""
     from pplkit.storage.h5 import open_h5, read_attr
+    from pplkit.storage.views import DiskArray
 
-    arrays, attrs = read_arrays(path, kinds=("labels", "dataset"))
+    # a dataset file's steps and frames are not labels: left on disk unread
+    arrays, attrs = read_arrays(path, kinds=("labels", "dataset"), lazy=("steps/", "frames/"))
+    for value in arrays.values():
+        if isinstance(value, DiskArray):
+            value.handle.close()
     group_attrs: dict[str, dict[str, Any]] = {}
     with open_h5(path) as f:
         if "policy_labels" in f:

@@ -14,20 +14,32 @@ How fast that can be depends on how the array is stored:
   per run of consecutive missing chunks, in file order), and the windows are gathered from
   the needed chunks laid side by side. The cache (``cache_bytes``, least recently used out
   first) keeps decoded chunks between batches, so a file that fits it is decoded once.
+* **One row per chunk, deflate-compressed bytes** (``frames/image``: a 64 × 64 frame a chunk,
+  gzip): HDF5 costs tens of microseconds per chunk, more than inflating a frame, so the
+  chunks' file offsets are listed once (``chunk_iter``) and a batch's missing rows are read
+  with ``os.pread`` (one read per run of chunks that follow each other in the file) and
+  inflated with ``zlib`` (:class:`RowChunks`); the same decoded-row cache keeps them. Only
+  for 1-byte elements (HDF5's shuffle filter is then the identity) and only deflate and
+  shuffle filters; anything else goes through HDF5 as above.
 * **Contiguous but not mappable** (e.g. big-endian): one HDF5 read per window.
 
 A memmap is only made after checking that the run lies inside the file and the dtype is
-plain numeric; nothing in the file is executed, and the mapping is read-only.
+plain numeric; nothing in the file is executed, and the mapping is read-only. Raw chunk reads
+check that every chunk lies inside the file and inflates to exactly one row.
 """
 
 from __future__ import annotations
 
 import os
+import zlib
 from collections import OrderedDict
 from pathlib import Path
 
 import h5py
 import numpy as np
+
+# Bytes per os.pread of consecutive raw chunks (RowChunks).
+RAW_READ_BYTES = 4 << 20
 
 
 def _in_order_offset(ds: h5py.Dataset) -> int | None:
@@ -52,6 +64,116 @@ def _in_order_offset(ds: h5py.Dataset) -> int | None:
     return int(offsets[0])
 
 
+def _row_chunk_table(ds: h5py.Dataset, path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(offsets, sizes, raw)`` of each row's chunk where ``ds`` is stored one row per chunk, deflated, else ``None``.
+
+    ``raw[i]``: chunk ``i`` was stored without deflate (HDF5 skips a filter that does not shrink it).
+    """
+    if ds.chunks is None or ds.ndim < 2 or int(ds.chunks[0]) != 1 or tuple(ds.chunks[1:]) != tuple(ds.shape[1:]):
+        return None
+    if ds.dtype.itemsize != 1 or ds.dtype.kind not in "biu" or ds.shape[0] == 0:
+        return None
+    plist = ds.id.get_create_plist()
+    codes = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+    if codes.count(h5py.h5z.FILTER_DEFLATE) != 1 or any(c not in (h5py.h5z.FILTER_DEFLATE, h5py.h5z.FILTER_SHUFFLE) for c in codes):
+        return None
+    n = int(ds.shape[0])
+    if ds.id.get_num_chunks() != n:
+        return None
+    offsets = np.full(n, -1, dtype=np.int64)
+    sizes = np.zeros(n, dtype=np.int64)
+    masks = np.zeros(n, dtype=np.int64)
+
+    def visit(info: h5py.h5d.StoreInfo) -> None:
+        i = int(info.chunk_offset[0])
+        offsets[i], sizes[i], masks[i] = info.byte_offset, info.size, info.filter_mask
+
+    if hasattr(ds.id, "chunk_iter"):
+        ds.id.chunk_iter(visit)
+    else:  # pragma: no cover - HDF5 before 1.12.3
+        for i in range(n):
+            visit(ds.id.get_chunk_info(i))
+    row_bytes = int(np.prod(ds.shape[1:], dtype=np.int64))
+    file_bytes = os.path.getsize(path)
+    raw = (masks & (1 << codes.index(h5py.h5z.FILTER_DEFLATE))) != 0
+    if (np.any(offsets < 0) or np.any(offsets + sizes > file_bytes) or np.any(sizes <= 0)
+            or np.any(sizes[raw] != row_bytes) or np.any(sizes > row_bytes + row_bytes // 100 + 1024)):
+        return None  # not what pplkit writes: leave it to HDF5
+    return offsets, sizes, raw
+
+
+class RowChunks:
+    """Rows of an array stored one deflated chunk per row, read with ``os.pread`` and ``zlib`` (module docstring).
+
+    ``table`` is :func:`_row_chunk_table`'s; the file is opened read-only on first use in each process.
+    """
+
+    def __init__(self, path: Path | str, shape: tuple[int, ...], dtype: np.dtype,
+                 table: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        self.path = Path(path)
+        self.shape = shape
+        self.dtype = np.dtype(dtype)
+        self.offsets, self.sizes, self.raw = table
+        self.row_bytes = int(np.prod(shape[1:], dtype=np.int64)) * self.dtype.itemsize
+        self._fd: int | None = None
+        self._pid: int | None = None
+
+    def _file(self) -> int:
+        if self._fd is None or self._pid != os.getpid():
+            self._fd = os.open(self.path, os.O_RDONLY)
+            self._pid = os.getpid()
+        return self._fd
+
+    def read_rows(self, rows: np.ndarray, out: np.ndarray) -> None:
+        """Decode sorted distinct ``rows`` into ``out[i]`` (``out``: ``(len(rows), *row)``)."""
+        from pplkit.errors import DatasetFileError
+
+        fd = self._file()
+        rows = np.asarray(rows, dtype=np.int64)
+        flat = out.reshape(len(rows), -1).view(np.uint8)
+        off, size = self.offsets[rows], self.sizes[rows]
+        # runs of chunks that follow each other in the file: one pread each (at most RAW_READ_BYTES)
+        follows = off[1:] == off[:-1] + size[:-1]
+        i = 0
+        while i < len(rows):
+            j = i + 1
+            total = int(size[i])
+            while j < len(rows) and follows[j - 1] and total + int(size[j]) <= RAW_READ_BYTES:
+                total += int(size[j])
+                j += 1
+            data = os.pread(fd, total, int(off[i]))
+            if len(data) != total:
+                raise DatasetFileError(f"{self.path}: a chunk lies past the end of the file", "the file is truncated")
+            view = memoryview(data)
+            pos = 0
+            for k in range(i, j):
+                piece = view[pos:pos + int(size[k])]
+                pos += int(size[k])
+                if self.raw[rows[k]]:
+                    flat[k] = np.frombuffer(piece, dtype=np.uint8)
+                    continue
+                inflater = zlib.decompressobj()
+                try:
+                    row = inflater.decompress(piece, self.row_bytes)
+                except zlib.error as exc:
+                    raise DatasetFileError(f"{self.path}: chunk of row {int(rows[k])} does not inflate ({exc})",
+                                           "the file is damaged; run pplkit validate") from exc
+                if len(row) != self.row_bytes or inflater.unconsumed_tail:
+                    raise DatasetFileError(f"{self.path}: chunk of row {int(rows[k])} does not hold one row",
+                                           "the file is damaged; run pplkit validate")
+                flat[k] = np.frombuffer(row, dtype=np.uint8)
+            i = j
+
+    def close(self) -> None:
+        """Close the file (a later read opens it again)."""
+        if self._fd is not None and self._pid == os.getpid():
+            os.close(self._fd)
+        self._fd = None
+
+    def __del__(self) -> None:  # pragma: no cover - depends on the garbage collector
+        self.close()
+
+
 class OnDiskArray:
     """One array of an open HDF5 file, read by windows of rows (see the module docstring).
 
@@ -72,6 +194,8 @@ class OnDiskArray:
         row_bytes = int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._cache_chunks = max(4, int(cache_bytes) // max(1, self._chunk_rows * row_bytes))
+        table = _row_chunk_table(ds, path) if self._chunk_rows == 1 else None
+        self._raw = RowChunks(path, self.shape, self.dtype, table) if table is not None else None
         offset = _in_order_offset(ds)
         if offset is not None and self.dtype.isnative:
             nbytes = int(np.prod(self.shape, dtype=np.int64)) * self.dtype.itemsize
@@ -84,12 +208,19 @@ class OnDiskArray:
         """Whether reads go through a memory map (else through HDF5)."""
         return self._map is not None
 
+    @property
+    def raw_chunks(self) -> bool:
+        """Whether rows are read as raw deflated chunks (:class:`RowChunks`), not through HDF5."""
+        return self._raw is not None
+
     def windows(self, starts: np.ndarray, width: int) -> np.ndarray:
         """Rows ``starts[i] … starts[i] + width − 1`` for each ``i``: ``(n, width, *row)``, or ``(n, *row)`` if width 1."""
         starts = np.asarray(starts, dtype=np.int64)
         if self._map is not None:
             return self._map[starts[:, None] + np.arange(width)] if width > 1 else self._map[starts]
-        if self._chunk_rows and len(starts):
+        if self._raw is not None and len(starts):
+            out = self._windows_from_rows(starts, width)
+        elif self._chunk_rows and len(starts):
             out = self._windows_from_chunks(starts, width)
         else:
             out = self._windows_one_read_each(starts, width)
@@ -139,6 +270,30 @@ class OnDiskArray:
         base = np.searchsorted(needed, lo) * c + (starts - lo * c)
         return buffer[base[:, None] + np.arange(width)]
 
+    def _windows_from_rows(self, starts: np.ndarray, width: int) -> np.ndarray:
+        """Windows of an array with one raw-readable chunk per row: missing rows decoded, the rest from the cache."""
+        assert self._raw is not None
+        wanted = starts[:, None] + np.arange(width)
+        unique, inverse = np.unique(wanted, return_inverse=True)
+        values = np.empty((len(unique), *self.shape[1:]), dtype=self.dtype)
+        missing = []
+        for i, k in enumerate(unique.tolist()):
+            chunk = self._chunk(k)
+            if chunk is None:
+                missing.append(i)
+            else:
+                values[i] = chunk[0]
+        if missing:
+            index = np.asarray(missing, dtype=np.int64)
+            decoded = np.empty((len(index), *self.shape[1:]), dtype=self.dtype)
+            self._raw.read_rows(unique[index], decoded)
+            values[index] = decoded
+            for i, row in zip(index.tolist(), decoded):  # copies: a cached row must not keep the block alive
+                self._cache[int(unique[i])] = row[None].copy()
+            while len(self._cache) > self._cache_chunks:
+                self._cache.popitem(last=False)
+        return values[inverse.reshape(wanted.shape)]
+
     def rows(self, sl: slice) -> np.ndarray:
         """``array[sl]`` as an in-memory array."""
         if self._map is not None:
@@ -149,3 +304,5 @@ class OnDiskArray:
         """Drop the memory map and cached chunks (unmapped once no batch view refers to it)."""
         self._map = None
         self._cache.clear()
+        if self._raw is not None:
+            self._raw.close()

@@ -346,7 +346,8 @@ def read_rollouts(path: Path | str, *, lazy: bool = False) -> Rollouts:
     ``lazy``: the per-step ``steps/*`` arrays stay on disk as :class:`~pplkit.storage.views.DiskArray`
     views (checked in blocks); call :meth:`Rollouts.close` when done (or let them go).
     """
-    arrays, attrs = read_arrays(path, kinds=("rollouts", "dataset"), lazy=("steps/",) if lazy else ())
+    # frames/* (read_frames reads them) never come into memory here: they stay on disk, unread
+    arrays, attrs = read_arrays(path, kinds=("rollouts", "dataset"), lazy=("steps/", "frames/") if lazy else ("frames/",))
     try:
         rollouts = Rollouts.from_arrays(arrays, attrs, path)
         problems = check_rollouts(rollouts)

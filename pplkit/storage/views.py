@@ -3,10 +3,11 @@
 A :class:`DiskArray` stands for one numeric dataset of a pplkit file (``shape``, ``dtype``,
 ``len``) and reads only what it is indexed with: ``a[i]``, ``a[lo:hi]``, ``a[rows]`` for an
 integer array of any shape (read as a few contiguous slabs of at most
-:data:`SLAB_ROWS` rows around the sorted rows, so a batch of nearby steps is one read) or a
-boolean mask. ``blocks()`` yields the rows in order, a block at a time, which makes a view an
-array source of :func:`pplkit.storage.h5.write_h5` (a file copied into another block by
-block). ``np.asarray(view)`` reads it all, for code that needs the whole array.
+:data:`SLAB_ROWS` rows and :data:`SLAB_BYTES` bytes around the sorted rows, so a batch of
+nearby steps is one read) or a boolean mask. ``blocks()`` yields the rows in order, a block
+at a time (at most :data:`SLAB_BYTES`), which makes a view an array source of
+:func:`pplkit.storage.h5.write_h5` (a file copied into another block by block).
+``np.asarray(view)`` reads it all, for code that needs the whole array.
 
 The views of one file share one :class:`FileHandle`, opened (with :func:`~pplkit.storage.h5.open_h5`'s
 checks) on the first read and closed by :meth:`FileHandle.close` or when the last view goes;
@@ -25,8 +26,11 @@ import numpy as np
 
 # Rows per read of blocks() and at most per slab of an indexed read.
 SLAB_ROWS = 1 << 16
-# Sorted rows further apart than this are read as separate slabs.
+# ... and at most this many bytes per read (rows of frames are 12 KiB each at 64 x 64).
+SLAB_BYTES = 16 << 20
+# Sorted rows further apart than this (or than GAP_BYTES of rows) are read as separate slabs.
 GAP_ROWS = 1024
+GAP_BYTES = 256 << 10
 
 
 class FileHandle:
@@ -130,8 +134,20 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
         return out if dtype is None else out.astype(dtype, copy=False)
 
     # ---- reads
-    def blocks(self, rows: int = SLAB_ROWS) -> Iterator[np.ndarray]:
-        """The rows in order, ``rows`` at a time."""
+    @property
+    def slab_rows(self) -> int:
+        """Rows per read: :data:`SLAB_ROWS`, fewer where rows are large (at most :data:`SLAB_BYTES` a read)."""
+        row_bytes = max(1, int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize)
+        return int(max(1, min(SLAB_ROWS, SLAB_BYTES // row_bytes)))
+
+    @property
+    def _gap_rows(self) -> int:
+        row_bytes = max(1, int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize)
+        return int(max(1, min(GAP_ROWS, GAP_BYTES // row_bytes)))
+
+    def blocks(self, rows: int | None = None) -> Iterator[np.ndarray]:
+        """The rows in order, ``rows`` at a time (default :attr:`slab_rows`: a block never exceeds 16 MiB)."""
+        rows = self.slab_rows if rows is None else int(rows)
         for lo in range(0, self.shape[0], rows):
             yield self._read(slice(lo, min(self.shape[0], lo + rows)))
 
@@ -168,7 +184,7 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
         """``array[rows]`` for integer ``rows`` of any shape: ``rows.shape + shape[1:]``.
 
         The distinct rows are read in sorted order as contiguous slabs (nearby rows share one
-        read; no slab exceeds :data:`SLAB_ROWS` rows), then put in the order asked for.
+        read; no slab exceeds :attr:`slab_rows` rows), then put in the order asked for.
         """
         rows = np.asarray(rows, dtype=np.int64)
         n = self.shape[0]
@@ -180,13 +196,14 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
         if flat.size:
             unique, inverse = np.unique(flat, return_inverse=True)
             values = np.empty((unique.size, *self.shape[1:]), dtype=self.dtype)
-            # cut where rows jump by more than GAP_ROWS, and wherever a slab would exceed SLAB_ROWS
-            cuts = np.flatnonzero(np.diff(unique) > GAP_ROWS) + 1
+            # cut where rows jump by more than the gap, and wherever a slab would exceed slab_rows
+            slab = self.slab_rows
+            cuts = np.flatnonzero(np.diff(unique) > self._gap_rows) + 1
             bounds = np.concatenate([[0], cuts, [unique.size]]).astype(np.int64)
             for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
                 while a < b:
                     lo = int(unique[a])
-                    c = a + int(np.searchsorted(unique[a:b], lo + SLAB_ROWS))
+                    c = a + int(np.searchsorted(unique[a:b], lo + slab))
                     hi = int(unique[c - 1]) + 1
                     values[a:c] = self._read(slice(lo, hi))[unique[a:c] - lo]
                     a = c
