@@ -23,8 +23,8 @@ pictures: a gradient and a moving square, gzip-compressible like renders, not no
 as an images file and carried by ``export hdf5 --images``; a batch of
 :data:`B_IMAGES` pairs × 64 steps (2·32·64 frames, 48 MiB) timed against numpy fancy indexing
 of the same frames in RAM: ``sample(fields=("image",))`` in RAM and lazily (one gzip chunk per
-frame, decoded per batch), every key in both modes, and one h5py slice per segment of the
-frames (the naive reader). Bytes per frame on disk are printed too.
+frame, decoded per batch: pread + zlib, and the same through HDF5's chunk reads), every key
+in both modes, and one h5py slice per segment of the frames (the naive reader). Bytes per frame on disk are printed too.
 
 Bars (benchmarks/README.md, "Speed bars"): in-RAM ``sample`` within 3× of numpy; lazy
 ``sample`` (every key) within 3× of numpy and never slower than one h5py slice per segment;
@@ -325,6 +325,11 @@ def images_bench(args: argparse.Namespace) -> int:
         rows["pplkit.load(path).sample, in RAM, every key"] = timeit(lambda: ram.sample(B_IMAGES, rng), reps)
         rows["pplkit lazy sample, image"] = timeit(lambda: lazy.sample(B_IMAGES, rng, fields="image"), reps)
         rows["pplkit lazy sample, every key"] = timeit(lambda: lazy.sample(B_IMAGES, rng), reps)
+        through_hdf5 = pplkit.load(path, lazy=True)
+        through_hdf5.sample(1, 0, fields="image")
+        through_hdf5._on_disk("frames/image")._raw = None  # the frames' chunks read by HDF5 instead of pread + zlib
+        rows["pplkit lazy sample, image, chunks read by HDF5"] = timeit(
+            lambda: through_hdf5.sample(B_IMAGES, rng, fields="image"), reps)
         with h5py.File(path, "r") as f:
             d_img = f["frames/image"]
 
@@ -345,6 +350,7 @@ def images_bench(args: argparse.Namespace) -> int:
               f"{in_ram.nbytes / 2**20:.0f} MiB; file {path.stat().st_size / 2**20:.0f} MiB)")
         lazy.close()
         ram.close()
+        through_hdf5.close()
     return 0
 
 

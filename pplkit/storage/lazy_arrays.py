@@ -124,45 +124,44 @@ class RowChunks:
             self._pid = os.getpid()
         return self._fd
 
-    def read_rows(self, rows: np.ndarray, out: np.ndarray) -> None:
-        """Decode sorted distinct ``rows`` into ``out[i]`` (``out``: ``(len(rows), *row)``)."""
+    def read_rows(self, rows: np.ndarray) -> list[bytes]:
+        """The decoded bytes of each of the sorted distinct ``rows`` (``row_bytes`` each)."""
         from pplkit.errors import DatasetFileError
 
         fd = self._file()
         rows = np.asarray(rows, dtype=np.int64)
-        flat = out.reshape(len(rows), -1).view(np.uint8)
-        off, size = self.offsets[rows], self.sizes[rows]
+        decoded: list[bytes] = []
+        off, size = self.offsets[rows].tolist(), self.sizes[rows].tolist()
+        raw = self.raw[rows].tolist()
+        n, row_bytes = len(rows), self.row_bytes
         # runs of chunks that follow each other in the file: one pread each (at most RAW_READ_BYTES)
-        follows = off[1:] == off[:-1] + size[:-1]
         i = 0
-        while i < len(rows):
-            j = i + 1
-            total = int(size[i])
-            while j < len(rows) and follows[j - 1] and total + int(size[j]) <= RAW_READ_BYTES:
-                total += int(size[j])
+        while i < n:
+            j, total = i + 1, size[i]
+            while j < n and off[j] == off[j - 1] + size[j - 1] and total + size[j] <= RAW_READ_BYTES:
+                total += size[j]
                 j += 1
-            data = os.pread(fd, total, int(off[i]))
+            data = os.pread(fd, total, off[i])
             if len(data) != total:
                 raise DatasetFileError(f"{self.path}: a chunk lies past the end of the file", "the file is truncated")
-            view = memoryview(data)
-            pos = 0
+            view, pos = memoryview(data), 0
             for k in range(i, j):
-                piece = view[pos:pos + int(size[k])]
-                pos += int(size[k])
-                if self.raw[rows[k]]:
-                    flat[k] = np.frombuffer(piece, dtype=np.uint8)
+                piece = view[pos:pos + size[k]]
+                pos += size[k]
+                if raw[k]:
+                    decoded.append(bytes(piece))
                     continue
-                inflater = zlib.decompressobj()
-                try:
-                    row = inflater.decompress(piece, self.row_bytes)
+                try:  # the stored size bounds the output: a chunk that inflates to more than a row is refused
+                    row = zlib.decompress(piece, zlib.MAX_WBITS, row_bytes)
                 except zlib.error as exc:
                     raise DatasetFileError(f"{self.path}: chunk of row {int(rows[k])} does not inflate ({exc})",
                                            "the file is damaged; run pplkit validate") from exc
-                if len(row) != self.row_bytes or inflater.unconsumed_tail:
+                if len(row) != row_bytes:
                     raise DatasetFileError(f"{self.path}: chunk of row {int(rows[k])} does not hold one row",
                                            "the file is damaged; run pplkit validate")
-                flat[k] = np.frombuffer(row, dtype=np.uint8)
+                decoded.append(row)
             i = j
+        return decoded
 
     def close(self) -> None:
         """Close the file (a later read opens it again)."""
@@ -276,20 +275,22 @@ class OnDiskArray:
         wanted = starts[:, None] + np.arange(width)
         unique, inverse = np.unique(wanted, return_inverse=True)
         values = np.empty((len(unique), *self.shape[1:]), dtype=self.dtype)
+        flat = values.reshape(len(unique), -1).view(np.uint8)
         missing = []
         for i, k in enumerate(unique.tolist()):
             chunk = self._chunk(k)
             if chunk is None:
                 missing.append(i)
             else:
-                values[i] = chunk[0]
+                flat[i] = chunk
         if missing:
-            index = np.asarray(missing, dtype=np.int64)
-            decoded = np.empty((len(index), *self.shape[1:]), dtype=self.dtype)
-            self._raw.read_rows(unique[index], decoded)
-            values[index] = decoded
-            for i, row in zip(index.tolist(), decoded):  # copies: a cached row must not keep the block alive
-                self._cache[int(unique[i])] = row[None].copy()
+            decoded = self._raw.read_rows(unique[missing])
+            keep = len(missing) - self._cache_chunks  # rows before this would leave the cache again at once
+            for n, (i, row) in enumerate(zip(missing, decoded)):
+                array = np.frombuffer(row, dtype=np.uint8)  # a view of the decoded bytes, which it keeps alive
+                flat[i] = array
+                if n >= keep:
+                    self._cache[int(unique[i])] = array
             while len(self._cache) > self._cache_chunks:
                 self._cache.popitem(last=False)
         return values[inverse.reshape(wanted.shape)]
