@@ -631,8 +631,12 @@ class PreferenceDataset:
     def episodes(self) -> Iterator[dict[str, Any]]:
         """Each episode as a dict: ``observations (N+1, obs_dim)`` (final one last), ``actions (N, act_dim)``,
         ``rewards``/``terminations``/``truncations``/``success``/``log_prob (N,)``, ``dist_mean``/``dist_log_std
-        (N, act_dim)``, and ``id``, ``policy`` (index), ``policy_id``, ``seed``, ``return``, ``goal``."""
+        (N, act_dim)``, and ``id``, ``policy`` (index), ``policy_id``, ``seed``, ``return``, ``goal``; where
+        every step has a frame and the file has the final views, ``images (N+1, H, W, 3) uint8`` (the final
+        observation's view last, as ``observations``)."""
         a = self._arrays
+        every_frame = (self.has_images and self._shapes["frames/image"][0] == self.n_steps
+                       and "frames/final_image" in self._shapes)
         ids = a["policies/id"]
         fields = {"actions": "steps/actions", "rewards": "steps/rewards", "terminations": "steps/terminations",
                   "truncations": "steps/truncations", "success": "steps/success", "log_prob": "steps/log_prob",
@@ -643,6 +647,9 @@ class PreferenceDataset:
             ep: dict[str, Any] = {"id": e}
             obs = self._slice("steps/observations", sl)
             ep["observations"] = np.concatenate([obs, a["episodes/final_observation"][e][None]])
+            if every_frame:  # frame rows are step rows
+                final = self._slice("frames/final_image", slice(e, e + 1))
+                ep["images"] = np.concatenate([self._slice("frames/image", sl), final])
             for key, name in fields.items():
                 ep[key] = self._slice(name, sl)
             pol = int(a["episodes/policy"][e])

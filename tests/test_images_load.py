@@ -258,3 +258,18 @@ def test_a_lazy_dataset_reads_its_frames_as_raw_chunks(built):
     lazy = pplkit.load(folder / "dataset.h5", lazy=True)
     lazy.sample(2, 0, fields="image")
     assert lazy._on_disk("frames/image").raw_chunks
+
+
+def test_episodes_carry_their_images_where_every_step_has_a_frame(built):
+    files, folder = built
+    r = files.rollouts
+    for lazy in (False, True):
+        episodes = list(pplkit.load(folder / "dataset.h5", lazy=lazy).episodes())
+        assert len(episodes) == r.n_episodes
+        for ep in episodes:
+            sl = r.episode_slice(ep["id"])
+            assert ep["images"].shape == (sl.stop - sl.start + 1, SIZE, SIZE, 3) == ep["observations"].shape[:1] + (SIZE, SIZE, 3)
+            np.testing.assert_array_equal(ep["images"][:-1], frames_of(np.arange(sl.start, sl.stop)))
+            np.testing.assert_array_equal(ep["images"][-1], frame_of_step(sl.stop - 1, final=True))
+    # frames of the segments only: no per-episode images
+    assert "images" not in next(pplkit.load(folder / "dataset-segments.h5").episodes())
