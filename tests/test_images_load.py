@@ -139,6 +139,11 @@ def test_a_segment_without_frames_is_a_clear_error(built, tmp_path):
     attrs = {key: v for key, v in attrs.items() if key not in ("schema_version", "kind", "pplkit_version", "created_utc",
                                                                "command", "content_sha256")}
     write_h5(tmp_path / "holes.h5", "dataset", arrays, attrs)
+    from pplkit.storage.validate import validate_file
+
+    problems = validate_file(tmp_path / "holes.h5").problems
+    assert any("segments have steps without frames (first: segment" in p for p in problems), problems
+    assert validate_file(folder / "dataset-segments.h5").ok
     for lazy in (False, True):
         ds = pplkit.load(tmp_path / "holes.h5", lazy=lazy)
         covered = [m for m in range(lb.n_pairs)

@@ -185,11 +185,28 @@ def _semantic_problems(kind: str, arrays: dict[str, np.ndarray], attrs: dict[str
             problems.extend(check_labels(labels))
         if kind == "dataset" and not problems:
             problems.extend(_segment_bounds(arrays))
+        if kind == "dataset" and not problems and frames is not None:
+            problems.extend(_frames_cover_segments(frames, arrays))
     except PplkitError as exc:
         problems.append(exc.message)
     except (KeyError, ValueError, TypeError, IndexError) as exc:
         problems.append(f"tables are inconsistent ({type(exc).__name__}: {exc})")
     return problems
+
+
+def _frames_cover_segments(frames: Any, arrays: dict[str, np.ndarray]) -> list[str]:
+    """A dataset's frames show every step of every segment (what its batches' images need)."""
+    from pplkit.storage.images import segment_frame_rows
+
+    length = arrays["segments/length"]
+    if not len(length):
+        return []
+    rows = segment_frame_rows(frames.step_index, arrays["segments/step_index"], int(length[0]))
+    bad = np.flatnonzero(rows < 0)
+    if bad.size:
+        return [f"frames/step_index: {bad.size} of {len(rows)} segments have steps without frames "
+                f"(first: segment {int(bad[0])})"]
+    return []
 
 
 def _segment_bounds(arrays: dict[str, np.ndarray]) -> list[str]:
