@@ -99,11 +99,14 @@ class PreferenceDataset:
     ``torch.utils.data.Dataset``; ``ds.transitions()`` D4RL-style flat arrays;
     ``ds.episodes()`` one dict per episode. ``lazy=True`` keeps per-step arrays and policy
     labels on disk (the file is reopened in each process, so DataLoader workers work).
+    ``lazy_images`` does the same for the frames alone (default: as ``lazy``).
     """
 
-    def __init__(self, path: Path | str, lazy: bool = False, cache_bytes: int = 64 << 20) -> None:
+    def __init__(self, path: Path | str, lazy: bool = False, cache_bytes: int = 64 << 20,
+                 lazy_images: bool | None = None) -> None:
         self.path = Path(path)
         self.lazy = bool(lazy)
+        self.lazy_images = self.lazy if lazy_images is None else bool(lazy_images)
         self._cache_bytes = int(cache_bytes)
         self._file: h5py.File | None = None
         self._datasets: dict[str, h5py.Dataset] = {}
@@ -124,7 +127,12 @@ class PreferenceDataset:
                 raise DatasetFileError(f"{self.path} is damaged ({type(exc).__name__}: {exc})", "re-create it") from exc
             disk_names = self._check_layout(f)
         # steps/sim_state and frames/final_image (never in a batch) stay on disk in both modes.
-        small = [n for n in disk_names if n not in _NEVER_READ and (not self.lazy or not n.startswith(_ON_DISK_PREFIXES))]
+        def in_ram(n: str) -> bool:
+            if n == "frames/image":
+                return not self.lazy_images
+            return n not in _NEVER_READ and (not self.lazy or not n.startswith(_ON_DISK_PREFIXES))
+
+        small = [n for n in disk_names if in_ram(n)]
         arrays, attrs = read_arrays(self.path, kinds=("dataset",), names=small)
         self._arrays = arrays
         self.attrs = attrs
@@ -826,7 +834,8 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def load(path: Path | str, lazy: bool = False, cache_bytes: int = 64 << 20) -> PreferenceDataset:
+def load(path: Path | str, lazy: bool = False, cache_bytes: int = 64 << 20,
+         lazy_images: bool | None = None) -> PreferenceDataset:
     """Open an exported dataset file (``pplkit export hdf5``) as a :class:`PreferenceDataset`.
 
     In RAM by default; ``lazy=True`` reads per-step arrays and policy labels from disk per
@@ -834,7 +843,8 @@ def load(path: Path | str, lazy: bool = False, cache_bytes: int = 64 << 20) -> P
     per process for a compressed file, shared by its per-step, policy-label and frame arrays).
     A file with frames (``export hdf5 --images``) adds ``image_a``/``image_b (B, L, H, W, 3)
     uint8`` to batches: decoded into RAM when opened, or with ``lazy=True`` only the frames a
-    batch needs. Raises
+    batch needs; ``lazy_images`` chooses that for the frames alone (default: as ``lazy``), e.g.
+    ``load(path, lazy_images=True)`` keeps the steps in RAM and the frames on disk. Raises
     :class:`~pplkit.errors.DatasetFileError` for anything that is not a valid dataset file.
     """
-    return PreferenceDataset(path, lazy=lazy, cache_bytes=cache_bytes)
+    return PreferenceDataset(path, lazy=lazy, cache_bytes=cache_bytes, lazy_images=lazy_images)

@@ -68,6 +68,13 @@ def test_image_batches_are_the_segments_frames_lazily_and_in_ram(built, name):
         for key in a:
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)
     assert set(BATCH_KEYS) | {k[:-1] + "b" for k in BATCH_KEYS if k.endswith("_a")} == set(ram[1])
+    # steps in RAM, frames on disk (and the other way round): the same batches
+    for mixed in (pplkit.load(folder / name, lazy_images=True), pplkit.load(folder / name, lazy=True, lazy_images=False)):
+        assert ("frames/image" in mixed._arrays) == (not mixed.lazy_images)
+        got = mixed.get_batch(pairs)
+        for key in got_ram:
+            np.testing.assert_array_equal(got[key], got_ram[key], err_msg=key)
+        mixed.close()
     ram.close()
     lazy.close()
 
