@@ -268,3 +268,31 @@ def test_minari_export_refuses_frames_of_some_steps(files, tmp_path):
                      "--images", tmp_path / "images.h5")
     assert_one_error(result, "Minari's image observations need every step's frame", "pplkit render")
     assert not (tmp_path / "m" / "pplkit" / "p" / "img-v0").exists()
+
+
+@pytest.mark.parametrize("code", [28, 13])  # ENOSPC, EACCES
+def test_cpl_image_npz_write_error_is_one_line_and_leaves_nothing(files, tmp_path, monkeypatch, code):
+    import errno
+    import os
+
+    import pplkit.export.cpl as cpl
+
+    write_synthetic_images(tmp_path / "images.h5", files)
+    monkeypatch.setattr(cpl, "IMAGE_BLOCK_SEGMENTS", 4)
+    real = cpl.SegmentImages.blocks
+
+    def failing(self):
+        for i, block in enumerate(real(self)):
+            if i == 2:  # the disk fills up while the image obs is written
+                raise OSError(code, os.strerror(code))
+            yield block
+
+    monkeypatch.setattr(cpl.SegmentImages, "blocks", failing)
+    out = tmp_path / "out" / "cpl.npz"
+    out.parent.mkdir()
+    result = run_cli("export", "cpl", files.labels_path, "--out", out, "--images", tmp_path / "images.h5")
+    assert_one_error(result, os.strerror(code))
+    assert code in (errno.ENOSPC, errno.EACCES)
+    assert sorted(p.name for p in out.parent.iterdir()) == []  # no npz, no temporary file, no lock
+    monkeypatch.undo()
+    assert run_cli("export", "cpl", files.labels_path, "--out", out, "--images", tmp_path / "images.h5").exit_code == 0

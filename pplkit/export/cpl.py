@@ -86,8 +86,12 @@ class SegmentImages:
 def save_npz(handle: BinaryIO, arrays: dict[str, Any], compress: bool = False) -> None:
     """``np.savez`` (or ``savez_compressed``) of ``arrays``, writing a :class:`SegmentImages` block by block.
 
-    The file is what numpy writes: a zip (ZIP64) of ``<key>.npy`` members, read by ``np.load``.
+    Without one it is ``np.savez`` itself; with one, the same layout written member by member:
+    a zip (ZIP64) of ``<key>.npy`` files, read by ``np.load``.
     """
+    if not any(isinstance(value, SegmentImages) for value in arrays.values()):
+        (np.savez_compressed if compress else np.savez)(handle, **arrays)
+        return
     method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
     with zipfile.ZipFile(handle, mode="w", compression=method, allowZip64=True) as zf:
         for key, value in arrays.items():
