@@ -296,3 +296,16 @@ def test_cpl_image_npz_write_error_is_one_line_and_leaves_nothing(files, tmp_pat
     assert sorted(p.name for p in out.parent.iterdir()) == []  # no npz, no temporary file, no lock
     monkeypatch.undo()
     assert run_cli("export", "cpl", files.labels_path, "--out", out, "--images", tmp_path / "images.h5").exit_code == 0
+
+
+def test_a_dataset_source_takes_the_images_of_its_rollouts(files, tmp_path):
+    """Re-exporting a dataset file: the images file must be of the rollouts its labels' provenance names."""
+    plain = tmp_path / "plain.h5"
+    export_hdf5(files.labels_path, plain)
+    frames = write_synthetic_images(tmp_path / "images.h5", files)
+    export_hdf5(plain, tmp_path / "with.h5", images=tmp_path / "images.h5")
+    with h5py.File(tmp_path / "with.h5", "r") as f:
+        np.testing.assert_array_equal(f["frames/image"][()], frames.image)
+    write_synthetic_images(tmp_path / "other.h5", files, sha256="ef" * 32)
+    with pytest.raises(PplkitError, match="was rendered from rollouts with content checksum efefefefefef"):
+        export_hdf5(plain, tmp_path / "bad.h5", images=tmp_path / "other.h5")
