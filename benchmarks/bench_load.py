@@ -327,7 +327,9 @@ def images_bench(args: argparse.Namespace) -> int:
         rows["pplkit lazy sample, every key"] = timeit(lambda: lazy.sample(B_IMAGES, rng), reps)
         through_hdf5 = pplkit.load(path, lazy=True)
         through_hdf5.sample(1, 0, fields="image")
-        through_hdf5._on_disk("frames/image")._raw = None  # the frames' chunks read by HDF5 instead of pread + zlib
+        reader = through_hdf5._on_disk("frames/image")
+        reader._raw = None  # the frames' chunks read by HDF5 instead of pread + zlib
+        reader._cache.clear()
         rows["pplkit lazy sample, image, chunks read by HDF5"] = timeit(
             lambda: through_hdf5.sample(B_IMAGES, rng, fields="image"), reps)
         with h5py.File(path, "r") as f:

@@ -275,22 +275,22 @@ class OnDiskArray:
         wanted = starts[:, None] + np.arange(width)
         unique, inverse = np.unique(wanted, return_inverse=True)
         values = np.empty((len(unique), *self.shape[1:]), dtype=self.dtype)
-        flat = values.reshape(len(unique), -1).view(np.uint8)
         missing = []
         for i, k in enumerate(unique.tolist()):
             chunk = self._chunk(k)
             if chunk is None:
                 missing.append(i)
             else:
-                flat[i] = chunk
+                values[i] = chunk[0]
         if missing:
             decoded = self._raw.read_rows(unique[missing])
             keep = len(missing) - self._cache_chunks  # rows before this would leave the cache again at once
             for n, (i, row) in enumerate(zip(missing, decoded)):
-                array = np.frombuffer(row, dtype=np.uint8)  # a view of the decoded bytes, which it keeps alive
-                flat[i] = array
+                # a (1, *row) chunk as the HDF5 path caches it: a view of the decoded bytes, which it keeps alive
+                chunk = np.frombuffer(row, dtype=self.dtype).reshape((1, *self.shape[1:]))
+                values[i] = chunk[0]
                 if n >= keep:
-                    self._cache[int(unique[i])] = array
+                    self._cache[int(unique[i])] = chunk
             while len(self._cache) > self._cache_chunks:
                 self._cache.popitem(last=False)
         return values[inverse.reshape(wanted.shape)]
