@@ -246,6 +246,18 @@ def main() -> int:
     return 0 if ok else 1
 
 
+def interleaved(fns: dict[str, Callable[[], object]], reps: int) -> dict[str, float]:
+    """Median seconds of each function over ``reps`` rounds that call each once, in turn (after a warm-up round)."""
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for r in range(reps + 1):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            if r:
+                times[name].append(time.perf_counter() - t)
+    return {name: statistics.median(v) for name, v in times.items()}
+
+
 def synthetic_frames(T: int, size: int = SIZE, block: int = 1024) -> object:
     """An array source of ``T`` smooth ``(size, size, 3)`` uint8 frames: a gradient and a square that moves with t."""
     from pplkit.storage.h5 import ArraySource
@@ -319,32 +331,34 @@ def images_bench(args: argparse.Namespace) -> int:
         ram = pplkit.load(path)
         ram_mb = rss_mb() - base - lazy_mb
         reps = max(5, args.reps // 3)
-        rows = {}
-        rows["numpy fancy indexing of frames, in RAM (reference)"] = timeit(numpy_batch, reps)
-        rows["pplkit.load(path).sample, in RAM, image"] = timeit(lambda: ram.sample(B_IMAGES, rng, fields="image"), reps)
-        rows["pplkit.load(path).sample, in RAM, every key"] = timeit(lambda: ram.sample(B_IMAGES, rng), reps)
-        rows["pplkit lazy sample, image"] = timeit(lambda: lazy.sample(B_IMAGES, rng, fields="image"), reps)
-        rows["pplkit lazy sample, every key"] = timeit(lambda: lazy.sample(B_IMAGES, rng), reps)
         through_hdf5 = pplkit.load(path, lazy=True)
         through_hdf5.sample(1, 0, fields="image")
         reader = through_hdf5._on_disk("frames/image")
         reader._raw = None  # the frames' chunks read by HDF5 instead of pread + zlib
         reader._cache.clear()
-        rows["pplkit lazy sample, image, chunks read by HDF5"] = timeit(
-            lambda: through_hdf5.sample(B_IMAGES, rng, fields="image"), reps)
-        with h5py.File(path, "r") as f:
-            d_img = f["frames/image"]
+        f = h5py.File(path, "r")
+        d_img = f["frames/image"]
 
-            def h5py_per_segment() -> object:
-                p = rng.integers(0, len(pair_a), size=B_IMAGES)
-                starts = step_index[np.concatenate([pair_a[p], pair_b[p]])]  # frame row = step row here
-                return [d_img[s:s + L] for s in starts.tolist()]
+        def h5py_per_segment() -> object:
+            p = rng.integers(0, len(pair_a), size=B_IMAGES)
+            starts = step_index[np.concatenate([pair_a[p], pair_b[p]])]  # frame row = step row here
+            return [d_img[s:s + L] for s in starts.tolist()]
 
-            rows["h5py, one slice of frames per segment"] = timeit(h5py_per_segment, reps)
+        readers = {
+            "numpy fancy indexing of frames, in RAM (reference)": numpy_batch,
+            "pplkit.load(path).sample, in RAM, image": lambda: ram.sample(B_IMAGES, rng, fields="image"),
+            "pplkit.load(path).sample, in RAM, every key": lambda: ram.sample(B_IMAGES, rng),
+            "pplkit lazy sample, image": lambda: lazy.sample(B_IMAGES, rng, fields="image"),
+            "pplkit lazy sample, every key": lambda: lazy.sample(B_IMAGES, rng),
+            "pplkit lazy sample, image, chunks read by HDF5": lambda: through_hdf5.sample(B_IMAGES, rng, fields="image"),
+            "h5py, one slice of frames per segment": h5py_per_segment,
+        }
+        rows = interleaved(readers, reps)  # one batch of each reader per round: a shared machine's load hits all alike
+        f.close()
         ref = rows["numpy fancy indexing of frames, in RAM (reference)"]
         payload = 2 * B_IMAGES * L * SIZE * SIZE * 3
         print(f"\nbatch of {B_IMAGES} pairs × {L} steps of {SIZE}×{SIZE} images ({payload / 2**20:.0f} MiB of image_a/image_b), "
-              f"warm page cache (median of {reps} runs)")
+              f"warm page cache (median of {reps} rounds, each reader once per round)")
         print(f"{'reader':<52} {'ms / batch':>11} {'× numpy':>9} {'frames/s':>11}")
         for name, seconds in rows.items():
             print(f"{name:<52} {seconds * 1e3:>11.2f} {seconds / ref:>9.2f} {2 * B_IMAGES * L / seconds:>11.0f}")
