@@ -24,7 +24,7 @@ def _fmt(value: object, digits: int = 3) -> str:
 
 
 def info(
-    path: Path = typer.Argument(..., help="A rollouts, labels or dataset file."),
+    path: Path = typer.Argument(..., help="A rollouts, labels, dataset or images file."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Summarize a pplkit file: what it is, sizes, episodes per policy, label balance.
@@ -50,6 +50,15 @@ def info(
             t.add_row(p["id"], p["kind"], str(p["episodes"]), str(p["steps"]), _fmt(p["success_rate"], 2),
                       _fmt(p["mean_return"], 1), _fmt(p["checkpoint_success_rate"], 2), _fmt(p["train_step"]))
         console.print(t)
+    if "frames" in summary:
+        fr = summary["frames"]
+        render = fr["render"]
+        covers = "every step" + (" and each episode's final observation" if fr["final_frames"] else "") if fr["every_step"] \
+            else "the labelled segments' steps"
+        console.print(f"{fr['frames']} frames of {fr['height']}×{fr['width']} ({covers}), camera {render.get('camera')}, "
+                      f"{'fast' if render.get('fast') else 'full'} quality, {render.get('backend') or '?'} backend, "
+                      f"MuJoCo {render.get('mujoco_version', '?')}"
+                      + (f"; of {fr['rollouts'].get('path')}" if fr["rollouts"] else ""))
     if "labels" in summary:
         lb = summary["labels"]
         console.print(f"{lb['segments']} segments of {lb['segment_length']} steps, {lb['pairs']} pairs; "

@@ -15,6 +15,7 @@ import numpy as np
 
 from pplkit.label.analysis import analyze_labels
 from pplkit.storage.h5 import open_h5, read_attr
+from pplkit.storage.images import read_frames
 
 
 def summarize_file(path: Path | str) -> dict[str, Any]:
@@ -28,10 +29,30 @@ def summarize_file(path: Path | str) -> dict[str, Any]:
     summary: dict[str, Any] = {"path": str(path), "size_bytes": os.path.getsize(path), **header}
     kind = header["kind"]
     if kind in ("rollouts", "dataset"):
-        summary["rollouts"] = summarize_rollouts(read_rollouts(path))
+        rollouts = read_rollouts(path, lazy=True)  # the steps stay on disk: only shapes and episode tables are read
+        summary["rollouts"] = summarize_rollouts(rollouts)
+        rollouts.close()
     if kind in ("labels", "dataset"):
         summary["labels"] = summarize_labels(read_labels(path))
+    if kind in ("rollouts", "dataset", "images"):
+        frames = read_frames(path, lazy=True)
+        if frames is not None:
+            summary["frames"] = summarize_frames(frames, summary.get("rollouts", {}).get("steps"))
     return summary
+
+
+def summarize_frames(frames: Any, n_steps: int | None) -> dict[str, Any]:
+    """How many frames, their size, which steps they cover, and how they were rendered."""
+    n_steps = n_steps if n_steps is not None else frames.rollouts.get("n_steps")
+    return {
+        "frames": frames.n_frames,
+        "height": frames.size[0],
+        "width": frames.size[1],
+        "every_step": n_steps is not None and frames.n_frames == int(n_steps),
+        "final_frames": frames.final_image is not None,
+        "render": dict(frames.render),
+        "rollouts": dict(frames.rollouts),
+    }
 
 
 def summarize_rollouts(r: Any) -> dict[str, Any]:

@@ -309,3 +309,19 @@ def test_a_dataset_source_takes_the_images_of_its_rollouts(files, tmp_path):
     write_synthetic_images(tmp_path / "other.h5", files, sha256="ef" * 32)
     with pytest.raises(PplkitError, match="was rendered from rollouts with content checksum efefefefefef"):
         export_hdf5(plain, tmp_path / "bad.h5", images=tmp_path / "other.h5")
+
+
+def test_info_reports_the_frames_of_images_and_dataset_files(files, tmp_path):
+    images = tmp_path / "images.h5"
+    write_synthetic_images(images, files)
+    out = tmp_path / "dataset.h5"
+    assert run_cli("export", "hdf5", files.labels_path, "--out", out, "--images", images).exit_code == 0
+    n_steps = files.rollouts.n_steps
+    for path in (images, out):
+        result = runner.invoke(app, ["info", str(path), "--json"])
+        assert result.exit_code == 0, result.output
+        fr = json.loads(result.output)["frames"]
+        assert (fr["frames"], fr["height"], fr["width"], fr["every_step"], fr["final_frames"]) == (n_steps, SIZE, SIZE, True, True)
+        assert fr["render"]["camera"]
+        text = runner.invoke(app, ["info", str(path)], env={"COLUMNS": "200"}).output
+        assert f"{n_steps} frames of {SIZE}×{SIZE} (every step and each episode's final observation)" in text
