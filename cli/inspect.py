@@ -52,11 +52,13 @@ def info(
         console.print(t)
     if "frames" in summary:
         fr = summary["frames"]
-        final = f" + {fr['final_frames']} final observations" if fr["final_frames"] else ""
-        ref = f"; steps of {fr['rollouts']['path']}" if fr["rollouts"] else ""
-        console.print(f"{fr['frames']} frames{final} of {fr['height']}×{fr['width']} from camera {fr['camera']} "
-                      f"({'fast' if fr['fast'] else 'full'} quality, {fr['backend']}, MuJoCo {fr['mujoco_version']}), "
-                      f"{fr['coverage']} steps{ref}", soft_wrap=True)
+        render = fr["render"]
+        covers = "every step" + (" and each episode's final observation" if fr["final_frames"] else "") if fr["every_step"] \
+            else "the labelled segments' steps"
+        console.print(f"{fr['frames']} frames of {fr['height']}×{fr['width']} ({covers}), camera {render.get('camera')}, "
+                      f"{'fast' if render.get('fast') else 'full'} quality, {render.get('backend') or '?'} backend, "
+                      f"MuJoCo {render.get('mujoco_version', '?')}"
+                      + (f"; of {fr['rollouts'].get('path')}" if fr["rollouts"] else ""))
     if "labels" in summary:
         lb = summary["labels"]
         console.print(f"{lb['segments']} segments of {lb['segment_length']} steps, {lb['pairs']} pairs; "

@@ -112,12 +112,13 @@ def test_the_images_file_round_trips_with_its_provenance(files):
     assert result.exit_code == 0, result.output
     import json
 
-    for name, ref in (("images.h5", images.rollouts), ("rollouts.h5", None)):  # pplkit info names the frames
+    for name, ref in (("images.h5", images.rollouts), ("rollouts.h5", {})):  # pplkit info names the frames
         result = _invoke(["info", files / name, "--json"])
         assert result.exit_code == 0, result.output
-        assert json.loads(result.output)["frames"] == {
-            "frames": 60, "final_frames": 3, "height": 64, "width": 64, "camera": "corner", "fast": True,
-            "backend": images.render["backend"], "mujoco_version": mujoco.__version__, "coverage": "all", "rollouts": ref}
+        summary = json.loads(result.output)["frames"]
+        assert {k: summary[k] for k in ("frames", "height", "width", "every_step", "final_frames", "rollouts")} == {
+            "frames": 60, "height": 64, "width": 64, "every_step": True, "final_frames": True, "rollouts": ref}
+        assert summary["render"]["mujoco_version"] == mujoco.__version__ and summary["render"]["camera"] == "corner"
     with open_h5(files / "images.h5") as f:  # one frame per chunk, compressed
         assert f["frames/image"].chunks == (1, 64, 64, 3) and f["frames/image"].compression == "gzip"
 
