@@ -312,8 +312,12 @@ def test_a_build_renders_the_labelled_segments_after_labelling(render_backend, t
     covered = sorted({int(s) + j for s, n in zip(lb.segment_step_index, lb.segment_length) for j in range(int(n))})
     np.testing.assert_array_equal(images.step_index, covered)
     assert images.image.shape == (len(covered), 32, 32, 3) and images.final_image is None
-    assert result.files["hdf5"].is_file()
+    # the export carries them: the dataset file's frames are the images file's
+    carried = read_frames(result.files["hdf5"], lazy=False, kinds=("dataset",))
+    np.testing.assert_array_equal(carried.step_index, covered)
+    np.testing.assert_array_equal(carried.image, images.image)
     assert any(line.startswith("images: 32×32 from corner, the labelled segments") for line in lines)
+    assert not any("does not carry images" in line for line in lines), lines
     again = build(recipe, tmp_path / "out")
     assert {s.stage: s.status for s in again.stages}["images"] == "skipped"
 
