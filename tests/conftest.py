@@ -1,4 +1,4 @@
-"""Shared test setup: one torch thread (2-core machine), headless matplotlib."""
+"""Shared test setup: one torch thread (2-core machine), headless matplotlib, the render backend fixture."""
 
 from __future__ import annotations
 
@@ -22,3 +22,16 @@ def pytest_configure(config: pytest.Config) -> None:
         torch.set_num_threads(1)
     except ImportError:  # pragma: no cover
         pass
+
+
+@pytest.fixture(scope="module")
+def render_backend() -> str:
+    """The MuJoCo render backend of this machine (EGL or OSMesa); the test is skipped, with the reason printed, where none works."""
+    from pplkit.errors import PplkitError
+    from pplkit.render import backend
+
+    try:
+        return backend.choose_backend()
+    except PplkitError as exc:
+        print(f"\nSKIP reason: {exc}")  # shown with -s and in CI logs (-rs)
+        pytest.skip(f"no MuJoCo render backend here: {exc}")

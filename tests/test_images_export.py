@@ -19,20 +19,9 @@ from pplkit.storage.labels import write_labels
 from pplkit.storage.validate import validate_file
 from tests.fixtures_dataset import DatasetFiles, write_dataset_files
 from tests.fixtures_images import SIZE, frame_of_step, segment_steps, synthetic_frames, write_synthetic_images
+from tests.test_export import assert_one_error, run_cli
 
 runner = CliRunner()
-
-
-def run_cli(*args: object):
-    return runner.invoke(app, [str(a) for a in args])
-
-
-def assert_one_error(result, *fragments: str) -> None:
-    assert result.exit_code == 2, result.output
-    lines = [line for line in result.output.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
 
 
 @pytest.fixture

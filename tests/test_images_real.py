@@ -18,20 +18,11 @@ from typer.testing import CliRunner
 
 import pplkit
 from pplkit.cli.app import app
-from pplkit.errors import PplkitError
 from pplkit.render import backend
 
 runner = CliRunner()
 pytestmark = pytest.mark.slow
 
-
-@pytest.fixture(scope="module")
-def render_backend():
-    try:
-        return backend.choose_backend()
-    except PplkitError as exc:
-        print(f"\nSKIP reason: {exc}")
-        pytest.skip(f"no MuJoCo render backend here: {exc}")
 
 
 def _render_all(rollouts_path: str, images_path: str) -> None:

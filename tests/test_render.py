@@ -14,15 +14,6 @@ from pplkit.errors import PplkitError
 from pplkit.render import backend
 
 
-@pytest.fixture(scope="module")
-def render_backend():
-    try:
-        return backend.choose_backend()
-    except PplkitError as exc:
-        print(f"\nSKIP reason: {exc}")  # shown with -s and in CI logs (-rs)
-        pytest.skip(f"no MuJoCo render backend here: {exc}")
-
-
 def _live_and_restored(out_path: str) -> None:
     """Child process: record 30 steps rendering each live, then restore them in a fresh env and render again."""
     from pplkit.envs import describe_env, make_env

@@ -32,14 +32,6 @@ runner = CliRunner()
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def render_backend():
-    try:
-        return backend.choose_backend()
-    except PplkitError as exc:
-        print(f"\nSKIP reason: {exc}")  # shown with -s and in CI logs (-rs)
-        pytest.skip(f"no MuJoCo render backend here: {exc}")
-
 
 def _pplkit(args: list[str], env_backend: str | None = None, **kwargs) -> subprocess.CompletedProcess:
     """``pplkit ARGS`` in a fresh process (``python -m pplkit.cli.app``)."""
