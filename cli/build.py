@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import re
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +12,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from pplkit.build.builder import STAGES, build_many
-from pplkit.build.ray_executor import ADDRESS_ENV
+from pplkit.build.ray_executor import check_address
 from pplkit.build.recipe import list_recipes, load_recipe
 from pplkit.cli.errors import on_interrupt, resume_argv
 from pplkit.data import DATA_ENV, recipes_dir
@@ -37,24 +36,6 @@ def _size(path: Path) -> str:
     return str(total)
 
 
-# What `--ray ADDRESS` may name: host:port, ray://host:port (Ray Client), auto or local.
-_RAY_ADDRESS = re.compile(r"^(auto|local|ray://\S+|[A-Za-z0-9_.\-]+:\d+|\[[0-9A-Fa-f:.]+\]:\d+)$")
-
-
-def split_ray_address(tokens: list[str]) -> tuple[list[str], str | None]:
-    """Split ``--ray ADDRESS`` from the recipes: (recipes, address or ``None``).
-
-    ``--ray`` is a flag, so an address written after it arrives among the recipe arguments;
-    a token is taken as the address when it has the form of one (``host:6379``,
-    ``ray://host:10001``, ``auto``, ``local``) and is not a recipe file. Recipe names never
-    contain ``:``.
-    """
-    addresses = [t for t in tokens if _RAY_ADDRESS.match(t) and not Path(t).is_file()]
-    if len(addresses) > 1:
-        raise PplkitError(f"--ray takes one address, got {', '.join(addresses)}", "name one cluster, e.g. --ray head-node:6379")
-    return [t for t in tokens if t not in addresses], (addresses[0] if addresses else None)
-
-
 def build(
     recipes: list[str] | None = typer.Argument(
         None, help="Recipe files (.toml) or names of the shipped recipes (--list); with --ray several build side by side."),
@@ -64,23 +45,23 @@ def build(
     only: str | None = typer.Option(None, "--only", help=f"Run one stage only: {', '.join(STAGES)}."),
     force: bool = typer.Option(False, "--force", help="Re-run stages even when up to date."),
     list_: bool = typer.Option(False, "--list", help="List the shipped recipes (and the folder they are in) and exit."),
-    ray: bool = typer.Option(
-        False, "--ray", help="--ray [ADDRESS]: run trainings, recording and the critic pass as Ray tasks, on the cluster at "
-                             f"ADDRESS (host:6379, ray://host:10001, auto; local = start one here), else at ${ADDRESS_ENV} "
-                             "if set, else on a Ray instance started here (needs pplkit\\[ray]; see docs/RAY.md)."),
-    ray_address: str | None = typer.Option(
-        None, "--ray-address", help="The same as --ray ADDRESS; implies --ray."),
+    ray: str | None = typer.Option(
+        None, "--ray", metavar="ADDRESS",
+        help="Run trainings, recording, the critic pass and rendering as Ray tasks: local (a Ray instance started here, "
+             "every core), auto (the cluster this machine joined, or $RAY_ADDRESS), host:6379 or ray://host:10001 "
+             "(needs pplkit\\[ray]; see docs/RAY.md)."),
     train: bool = typer.Option(
         False, "--train", help="Allow training an oracle where a recipe has no zoo (otherwise the build stops and says "
                                "what it would train, and for how long)."),
 ) -> None:
     """Run oracle → record → label → (images) → export from TOML recipes; re-runs skip what is up to date.
 
-    Without --ray everything runs in this process. With --ray the independent units run on
-    Ray and this process writes every file: the same files as without it.
+    Without --ray everything runs in this process. With --ray ADDRESS the independent units
+    run on Ray and this process writes every file: the same files as without it.
 
     Example: pplkit build datasets/recipes/demo.toml --out demo-output
-    (on a cluster: pplkit build a.toml b.toml --ray head-node:6379)
+
+    Example: pplkit build a.toml b.toml --ray head-node:6379 --out builds   (on a cluster; --ray local: this machine)
     """
     if list_:
         folder = recipes_dir()
@@ -92,13 +73,10 @@ def build(
         console.print(table)
         console.print(f"in {folder} (${DATA_ENV} names another data folder)", soft_wrap=True, highlight=False)
         return
-    if ray and recipes:
-        recipes, address = split_ray_address(recipes)
-        if address is not None and ray_address is not None and address != ray_address:
-            raise PplkitError(f"two Ray addresses: --ray {address} and --ray-address {ray_address}", "give the address once")
-        ray_address = ray_address or address
     if not recipes:
         raise PplkitError("no recipe given", "pass a recipe file or name, or --list to see them")
+    if ray is not None:
+        check_address(ray)  # before the recipes are read
     parsed = [load_recipe(r) for r in recipes]
     several = len(parsed) > 1
     outs = [None if out is None else (out / r.name if several else out) for r in parsed]
@@ -128,10 +106,10 @@ def build(
         return {"record": record_progress, "images": images_progress}.get(stage, label_progress)
 
     executor = None
-    if ray or ray_address:
+    if ray is not None:
         from pplkit.build.ray_executor import RayExecutor
 
-        executor = RayExecutor(ray_address)
+        executor = RayExecutor(ray)
         err_console.print(f"ray: {executor.address}, {executor.parallelism} CPUs")
     try:
         with bar:

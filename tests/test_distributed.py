@@ -229,42 +229,35 @@ def test_two_recipes_into_one_folder_are_refused(recipes, tmp_path):
 
 def test_ray_missing_is_one_error_line(recipes, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
-    result = runner.invoke(app, ["build", str(recipes[0]), "--out", str(tmp_path / "out"), "--ray"])
+    result = runner.invoke(app, ["build", str(recipes[0]), "--out", str(tmp_path / "out"), "--ray", "local"])
     assert result.exit_code == 2
     lines = [line for line in result.output.splitlines() if line.startswith("error:")]
     assert len(lines) == 1 and "install pplkit[ray]" in lines[0], result.output
     assert not (tmp_path / "out").exists()
 
 
-def test_ray_address_after_the_flag_is_split_from_the_recipes(tmp_path):
-    from pplkit.cli.build import split_ray_address
-
-    recipe = tmp_path / "a.toml"
-    recipe.write_text("")
-    assert split_ray_address([str(recipe), "head-node:6379", "demo"]) == ([str(recipe), "demo"], "head-node:6379")
-    assert split_ray_address(["ray://10.0.0.1:10001", "demo"]) == (["demo"], "ray://10.0.0.1:10001")
-    assert split_ray_address(["auto", "demo"]) == (["demo"], "auto")
-    assert split_ray_address(["demo", str(recipe)]) == (["demo", str(recipe)], None)
-    with pytest.raises(PplkitError, match="one address"):
-        split_ray_address(["a:1", "b:2", "demo"])
-
-
-def test_two_ray_addresses_are_one_error_line(recipes, tmp_path):
-    result = runner.invoke(app, ["build", str(recipes[0]), "--ray", "a:1", "--ray-address", "b:2", "--out", str(tmp_path / "o")])
+@pytest.mark.parametrize("address", ["demo", "head-node", "http://head:6379", ""])
+def test_a_bad_ray_address_is_one_error_line(recipes, tmp_path, address):
+    result = runner.invoke(app, ["build", str(recipes[0]), "--ray", address, "--out", str(tmp_path / "o")])
     lines = [line for line in result.output.splitlines() if line.startswith("error:")]
-    assert result.exit_code == 2 and len(lines) == 1 and "two Ray addresses" in lines[0], result.output
+    assert result.exit_code == 2 and len(lines) == 1 and "is not a Ray address" in lines[0], result.output
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("form", ["--ray-address", "--ray"])
-def test_no_cluster_at_the_address_is_one_error_line(recipes, tmp_path, form):
+def test_ray_needs_an_address(recipes, tmp_path):
+    result = runner.invoke(app, ["build", str(recipes[0]), "--out", str(tmp_path / "o"), "--ray"])
+    assert result.exit_code == 2 and "requires an argument" in result.output, result.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_no_cluster_at_the_address_is_one_error_line(recipes, tmp_path):
     pytest.importorskip("ray")
     import socket
 
     with socket.socket() as s:  # a port on which nothing listens
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    result = runner.invoke(app, ["build", str(recipes[0]), "--out", str(tmp_path / "out"), form, f"127.0.0.1:{port}"])
+    result = runner.invoke(app, ["build", str(recipes[0]), "--out", str(tmp_path / "out"), "--ray", f"127.0.0.1:{port}"])
     assert result.exit_code == 2
     lines = [line for line in result.output.splitlines() if line.startswith("error:")]
     assert len(lines) == 1 and f"no Ray cluster answers at 127.0.0.1:{port}" in lines[0], result.output
@@ -292,7 +285,7 @@ def ray_instance():
 def test_ray_build_of_two_recipes_matches_the_local_build(ray_instance, recipes, tmp_path):
     loaded = [load_recipe(p) for p in recipes]
     build_many(loaded, [tmp_path / "local" / r.name for r in loaded])
-    result = runner.invoke(app, ["build", *map(str, recipes), "--out", str(tmp_path / "ray"), "--ray"], env={"COLUMNS": "200"})
+    result = runner.invoke(app, ["build", *map(str, recipes), "--out", str(tmp_path / "ray"), "--ray", "local"], env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
     assert "ray: local, 2 CPUs" in result.output and "build mountaincar" in result.output
     for r in loaded:

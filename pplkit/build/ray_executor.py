@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import socket
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -22,14 +23,22 @@ from typing import Any
 from pplkit.errors import PplkitError
 from pplkit.executor import Cancelled, Executor, OnResult, Unit
 
-ADDRESS_ENV = "PPLKIT_RAY_ADDRESS"
 LOCAL = "local"
+# What an address may be: local, auto, host:port, [v6]:port, or ray://… (Ray Client).
+_ADDRESS = re.compile(r"^(local|auto|ray://\S+|[A-Za-z0-9_.\-]+:\d+|\[[0-9A-Fa-f:.]+\]:\d+)$")
 # Errors of a worker's own I/O (temp files, a network filesystem) that may pass on a retry;
 # anything else a unit raises is deterministic and fails at once.
 TRANSIENT_ERRORS: tuple[type[BaseException], ...] = (OSError,)
 DEFAULT_MAX_RETRIES = 3
 POLL_S = 0.25  # how often a waiting driver thread checks whether another one stopped the build
 PROBE_TIMEOUT_S = 5.0
+
+
+def check_address(address: str) -> None:
+    """Refuse an address that is none of ``local``, ``auto``, ``host:port`` or ``ray://host:port``."""
+    if not _ADDRESS.match(address):
+        raise PplkitError(f"--ray {address!r} is not a Ray address",
+                          "use local (a Ray instance here), auto, host:6379 or ray://host:10001")
 
 
 def import_ray() -> Any:
@@ -62,7 +71,7 @@ def _probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
             pass
     except OSError as exc:
         raise PplkitError(f"no Ray cluster answers at {address} ({exc.strerror or exc})",
-                          f"start one with `ray start --head` (docs/RAY.md), or fix --ray-address / {ADDRESS_ENV}") from exc
+                          "start one with `ray start --head` (docs/RAY.md), or fix the --ray address") from exc
 
 
 def _call(fn: Callable[..., Any], *args: Any) -> Any:
@@ -75,15 +84,16 @@ class RayExecutor(Executor):
 
     ``address``: a cluster (``ray://host:10001``, ``host:6379``, ``auto``), or ``local`` to start
     a Ray instance in this process with ``num_cpus`` CPUs (default all) that only listens
-    on 127.0.0.1 and has no dashboard. ``None`` means ``$PPLKIT_RAY_ADDRESS`` if set, else
-    ``local``. If Ray is already initialised in this process, that instance is used as it
+    on 127.0.0.1 and has no dashboard. ``auto`` is Ray's own: ``$RAY_ADDRESS`` if set, else the
+    cluster this machine joined with ``ray start``. If Ray is already initialised in this process, that instance is used as it
     is (and left running by :meth:`close`).
     """
 
-    def __init__(self, address: str | None = None, *, num_cpus: int | None = None,
+    def __init__(self, address: str = LOCAL, *, num_cpus: int | None = None,
                  max_retries: int = DEFAULT_MAX_RETRIES) -> None:
         super().__init__()
-        self.address = address or os.environ.get(ADDRESS_ENV) or LOCAL
+        check_address(address)
+        self.address = address
         if self.address == LOCAL:
             local_only_environment()
         ray = import_ray()
@@ -101,7 +111,7 @@ class RayExecutor(Executor):
             except (ConnectionError, RuntimeError, ValueError) as exc:
                 raise PplkitError(
                     f"cannot connect to the Ray cluster at {self.address} ({_first_line(exc)})",
-                    f"start one with `ray start --head` (docs/RAY.md), or fix --ray-address / {ADDRESS_ENV}",
+                    "start one with `ray start --head` (docs/RAY.md), or fix the --ray address",
                 ) from exc
             self._owned = True
         self.parallelism = max(1, int(ray.cluster_resources().get("CPU", 1)))
