@@ -8,7 +8,10 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from pplkit.cli.options import with_config_options
 from pplkit.errors import PplkitError
+from pplkit.export.config import ExportConfig
+from pplkit.options import options_from_mapping
 
 console = Console()
 export_app = typer.Typer(
@@ -50,21 +53,23 @@ def _print(result: object, rows: dict[str, object]) -> None:
     console.print(table)
 
 
+def _config(options: dict | None) -> ExportConfig:
+    config = ExportConfig(**options_from_mapping(ExportConfig, options or {}, "the command line", flags=True))
+    config.check()
+    return config
+
+
 @export_app.command("hdf5")
+@with_config_options(ExportConfig, only=("reference_episodes", "reference_seed", "compression"))
 def hdf5(
     labels: Path = typer.Argument(..., help=LABELS_HELP),
     out_arg: Path | None = typer.Argument(None, metavar="OUT", help="Output dataset file (.h5)."),
     out_opt: Path | None = typer.Option(None, "--out", "-o", help=OUT_OPTION_HELP),
     rollouts: Path | None = typer.Option(None, "--rollouts", help=ROLLOUTS_HELP),
-    reference_episodes: int | None = typer.Option(
-        None, "--reference-episodes", min=1,
-        help="Record N episodes each of a random policy and of the --oracle for the reference scores "
-             "(default: take them from the rollouts' random/oracle episodes, else record 10)."),
-    reference_seed: int = typer.Option(0, "--reference-seed", help="Seed of the reference episodes."),
-    compression: str = typer.Option("none", "--compression", help="none, gzip or lzf."),
     oracle: Path | None = typer.Option(None, "--oracle", help=ORACLE_HELP),
     oracle_policy: str = typer.Option("oracle", "--oracle-policy", help=ORACLE_POLICY_HELP),
     images: Path | None = typer.Option(None, "--images", help=IMAGES_HELP),
+    options: dict | None = None,
 ) -> None:
     """One self-contained dataset file: flat steps, segments, pairs, labels, scores, policy labels, spaces, env, provenance.
 
@@ -77,35 +82,30 @@ def hdf5(
     """
     from pplkit.export.hdf5 import export_hdf5
 
+    config = _config(options)
     out = _output(out_arg, out_opt)
-    comp = None if compression == "none" else compression
-    if comp not in (None, "gzip", "lzf"):
-        raise PplkitError(f"unknown compression {compression!r}", "use none, gzip or lzf")
     with console.status("exporting dataset…"):
-        res = export_hdf5(labels, out, rollouts=rollouts, reference_episodes=reference_episodes,
-                          reference_seed=reference_seed, compression=comp, oracle=oracle, oracle_policy=oracle_policy,
-                          images=images)
+        res = export_hdf5(labels, out, rollouts=rollouts, reference_episodes=config.reference_episodes,
+                          reference_seed=config.reference_seed, compression=config.compression, oracle=oracle,
+                          oracle_policy=oracle_policy, images=images)
     _print(res, {"pairs": res.pairs, "segments": res.segments, "steps": res.details["steps"],
                  "episodes": res.details["episodes"], "frames": res.details["frames"], "ref_min_score": res.details["ref_min_score"],
                  "ref_max_score": res.details["ref_max_score"], "content_sha256": res.details["content_sha256"]})
 
 
 @export_app.command("minari")
+@with_config_options(ExportConfig, only=("reference_episodes", "reference_seed", "minari_jpeg"))
 def minari(
     labels: Path = typer.Argument(..., help=LABELS_HELP),
     dataset_id: str = typer.Argument(..., help="Minari dataset id, (namespace/)name-vN, e.g. pplkit/pendulum/mixed-v0."),
     root: Path | None = typer.Option(None, "--root", help="Minari datasets folder (default $MINARI_DATASETS_PATH or ~/.minari/datasets)."),
     rollouts: Path | None = typer.Option(None, "--rollouts", help=ROLLOUTS_HELP),
     force: bool = typer.Option(False, "--force", help="Replace an existing dataset of that id."),
-    reference_episodes: int | None = typer.Option(None, "--reference-episodes", min=1, help="As for pplkit export hdf5."),
-    reference_seed: int = typer.Option(0, "--reference-seed", help="Seed of the reference episodes."),
     oracle: Path | None = typer.Option(None, "--oracle", help=ORACLE_HELP),
     oracle_policy: str = typer.Option("oracle", "--oracle-policy", help=ORACLE_POLICY_HELP),
     images: Path | None = typer.Option(
         None, "--images", help=IMAGES_HELP + " Observations become Dict(state, image); needs a frame of every step."),
-    jpeg: bool = typer.Option(
-        True, "--jpeg/--no-jpeg", help="With images: Minari's default JPEG encoding (lossy, small), or raw frames "
-                                       "(exact, 12 KiB a 64×64 frame; needs minari 0.5.4)."),
+    options: dict | None = None,
 ) -> None:
     """A Minari dataset (HDF5 backend) of the episodes, policy labels in its infos; pairs in a sidecar file.
 
@@ -118,9 +118,11 @@ def minari(
     """
     from pplkit.export.minari import export_minari
 
+    config = _config(options)
+    jpeg = config.minari_jpeg
     with console.status("exporting Minari dataset…"):
         res = export_minari(labels, dataset_id, root=root, rollouts=rollouts, force=force,
-                            reference_episodes=reference_episodes, reference_seed=reference_seed,
+                            reference_episodes=config.reference_episodes, reference_seed=config.reference_seed,
                             oracle=oracle, oracle_policy=oracle_policy, images=images, jpeg=jpeg)
     images_text = "—" if res.details["images"] is None else "{}×{} (Dict observations state, image; {})".format(
         *res.details["images"], "JPEG" if jpeg else "raw")
@@ -129,17 +131,15 @@ def minari(
 
 
 @export_app.command("cpl")
+@with_config_options(ExportConfig, only=("cpl_layout", "cpl_compress"))
 def cpl(
     labels: Path = typer.Argument(..., help=LABELS_HELP),
     out_arg: Path | None = typer.Argument(None, metavar="OUT", help="Output .npz for CPL's FeedbackBuffer."),
     out_opt: Path | None = typer.Option(None, "--out", "-o", help=OUT_OPTION_HELP),
     rollouts: Path | None = typer.Option(None, "--rollouts", help=ROLLOUTS_HELP),
-    layout: str = typer.Option(
-        "pairs", "--layout", help="pairs: a-halves then b-halves, key 'label' (CPL mode comparison); "
-                                  "segments: distinct segments and score keys (CPL mode rank)."),
-    compress: bool = typer.Option(False, "--compress", help="np.savez_compressed (smaller, slower)."),
     images: Path | None = typer.Option(
         None, "--images", help=IMAGES_HELP + " obs becomes CPL's image obs (N, L, 3, H, W) uint8; state_obs keeps the states."),
+    options: dict | None = None,
 ) -> None:
     """CPL's segment npz: obs (N,L,D), action (N,L,A), reward (N,L), label and score_<model> keys.
 
@@ -153,8 +153,10 @@ def cpl(
     """
     from pplkit.export.cpl import export_cpl
 
+    config = _config(options)
+    layout = config.cpl_layout
     out = _output(out_arg, out_opt)
-    res = export_cpl(labels, out, rollouts=rollouts, layout=layout, compress=compress, images=images)
+    res = export_cpl(labels, out, rollouts=rollouts, layout=layout, compress=config.cpl_compress, images=images)
     images_text = "—" if res.details["images"] is None else "{}×{} (obs N, L, 3, H, W)".format(*res.details["images"])
     _print(res, {"layout": layout, "images": images_text, "segments written": res.details["segments_written"],
                  "pairs": res.pairs,

@@ -50,17 +50,18 @@ def _flags(field: OptionField) -> tuple[str, ...]:
     return (flag, *field.info.extra_flags)
 
 
-
-
-def with_config_options(cls: type, *, values: str = "options") -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """Decorate a Typer command so that it also takes every CLI option of ``cls``.
+def with_config_options(cls: type, *, values: str = "options",
+                        only: tuple[str, ...] | None = None) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Decorate a Typer command so that it also takes every CLI option of ``cls`` (or those named in ``only``).
 
     The command's own parameters stay first (in their order); the generated ones follow in
     field order. The command is called with ``values`` = ``{name: value}`` of the generated
     options that were given (``None`` = not given), unchecked: pass them through
     :func:`pplkit.options.options_from_mapping`.
     """
-    fields = [f for f in option_fields(cls) if f.info.cli]
+    fields = [f for f in option_fields(cls) if f.info.cli and (only is None or f.name in only)]
+    if only is not None and len(fields) != len(only):
+        raise TypeError(f"{cls.__name__} has no CLI options {sorted(set(only) - {f.name for f in fields})}")
 
     def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
         own = [p for p in inspect.signature(fn, eval_str=True).parameters.values() if p.name != values]

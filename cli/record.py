@@ -48,12 +48,15 @@ def record(
     if render is not None:
         # The OpenGL backend must be chosen before anything imports MuJoCo (it is read once, at
         # import): before resolve_behaviours, which builds the env.
+        from pplkit.render.config import RenderConfig
         from pplkit.render.live import LiveFrames
-        from pplkit.render.rollouts import settings_for
 
         if not config.sim_state:
             raise PplkitError("--render needs the simulator states (--no-sim-state drops them)", "drop --no-sim-state")
-        frames = LiveFrames(settings_for(render, camera or "corner"))
+        given = {"size": render, "camera": camera}
+        render_config = RenderConfig(**options_from_mapping(RenderConfig, given, "--render / --camera"))
+        render_config.check()
+        frames = LiveFrames(render_config.settings())
     desc, behaviours, warnings = resolve_behaviours(config, zoo, task)
     for warning in warnings:
         err_console.print(f"warning: {warning}", soft_wrap=True)

@@ -10,39 +10,38 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from pplkit.cli.errors import on_interrupt, resume_argv
+from pplkit.cli.options import with_config_options
+from pplkit.options import options_from_mapping
 from pplkit.record.journal import journal_dir
-from pplkit.render.rollouts import RenderProgress, render_rollouts, settings_for
+from pplkit.render.config import RenderConfig
+from pplkit.render.rollouts import RenderProgress, render_rollouts
 
 console = Console()
 err_console = Console(stderr=True)
 
 
+@with_config_options(RenderConfig)
 def render(
     rollouts: Path = typer.Argument(
         ..., help="Rollouts file written by pplkit record (a MuJoCo env: it stores simulator states)."),
     out: Path = typer.Option(
         ..., "--out", "-o", help="Images file to write (HDF5, atomically; replaced if it exists)."),
-    size: int = typer.Option(64, "--size", help="Image height and width in pixels (CPL's image datasets: 64)."),
-    camera: str = typer.Option(
-        "corner", "--camera", help="Camera of the model (Meta-World: corner, corner2, corner3, topview, …)."),
     labels: Path | None = typer.Option(
         None, "--labels", help="Render only the steps this labels file's segments cover (labels made from ROLLOUTS)."),
-    processes: int = typer.Option(1, "--processes", help="Worker processes rendering side by side."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted render of --out (same arguments)."),
-    backend: str | None = typer.Option(
-        None, "--backend",
-        help="OpenGL backend: egl (GPU) or osmesa (software); default: EGL where it works, else OSMesa."),
-    quality: str = typer.Option(
-        "fast", "--quality",
-        help="fast: no shadows, reflections or multisampling (over 10× faster in software); full: the scene's own."),
+    options: dict | None = None,
 ) -> None:
     """Render recorded steps to uint8 images: every step and final observation, or the labelled segments' steps.
 
     Example: pplkit render rollouts.h5 --size 64 --camera corner --processes 2 --out images.h5
 
     Example: pplkit render rollouts.h5 --labels labels.h5 --out images.h5   (only the steps segments cover)
+
+    Example: pplkit render rollouts.h5 --camera cpl --hide-goal --out images.h5   (CPL's image view)
     """
-    settings = settings_for(size, camera, quality, backend)
+    config = RenderConfig(**options_from_mapping(RenderConfig, options or {}, "the command line", flags=True))
+    config.check()
+    settings = config.settings()
     if resume and not journal_dir(out).exists():
         err_console.print(f"no journal of an interrupted render of {out}: rendering from the start")
     on_interrupt(f"finished units are kept in {journal_dir(out)}", resume_argv())
@@ -60,7 +59,7 @@ def render(
         bar.update(task, completed=p.frames_done, total=p.frames_total, rate=rate)
 
     try:
-        result = render_rollouts(rollouts, out, settings, labels_path=labels, processes=processes, resume=resume,
+        result = render_rollouts(rollouts, out, settings, labels_path=labels, processes=config.processes, resume=resume,
                                  progress=on_progress)
     finally:
         if started:
@@ -74,7 +73,8 @@ def render(
     console.print(table)
     resumed = (f"; {result.resumed_units} of {result.n_units} units resumed from the journal"
                if result.resumed_units else "")
-    console.print(f"{r['size']}×{r['size']} from camera {r['camera']} ({'fast' if r['fast'] else 'full'} quality, "
+    goal = ", goal hidden" if r.get("hide_goal") else ""
+    console.print(f"{r['size']}×{r['size']} from camera {r['camera']}{goal} ({'fast' if r['fast'] else 'full'} quality, "
                   f"{r['backend']}, MuJoCo {r['mujoco_version']}), {r['coverage']['mode']} steps{resumed}; "
                   f"content sha256 {result.content_sha256[:16]}…", soft_wrap=True)
 

@@ -109,7 +109,7 @@ CASES = [
     (["render", "{rollouts}", "--out", "{out}/i.h5"], "has no simulator states (steps/sim_state)"),
     (["render", "{labels}", "--out", "{out}/i.h5"], "is a labels file"),
     (["render", "{rollouts}", "--out", "{rollouts}"], "would overwrite the rollouts file it renders"),
-    (["render", "{rollouts}", "--size", "0", "--out", "{out}/i.h5"], "image size 0"),
+    (["render", "{rollouts}", "--size", "0", "--out", "{out}/i.h5"], "--size must be in [1, 1024], got 0"),
     (["render", "{rollouts}", "--labels", "{out}/missing.h5", "--out", "{out}/i.h5"], "has no simulator states"),
     (["render", "{out}/missing.h5", "--out", "{out}/i.h5"], "does not exist"),
     (["record", "--zoo", "{zoo}", "--policies", "0.2", "--episodes", "1000000000000", "--out", "{out}/r.h5"], "of memory"),

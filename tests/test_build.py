@@ -135,7 +135,13 @@ def test_every_shipped_recipe_is_valid():
          "neither names a zoo nor sets training steps"),
         ("[recipe\nname='x'", "is not valid TOML"),
         ("[recipe]\nname='x'\nenv='Pendulum-v1'\n[oracle]\nzoo='z'\n[record]\npolicies=['oracle']\nepisodes=1\n"
-         "[label]\n[export]\nformats=['parquet']\n", "formats"),
+         "[label]\n[export]\nformats=['parquet']\n", "formats must be one of hdf5, cpl, pt, minari, got 'parquet'"),
+        ("[recipe]\nname='x'\nenv='Pendulum-v1'\n[oracle]\nzoo='z'\n[record]\npolicies=['oracle']\nepisodes=1\n"
+         "[label]\n[export]\nreference_episodes=0\n", "reference_episodes must be positive, got 0 ([export] of"),
+        ("[recipe]\nname='x'\nenv='Pendulum-v1'\n[oracle]\nzoo='z'\n[record]\npolicies=['oracle']\nepisodes=1\n"
+         "[label]\n[export]\ncompresion='gzip'\n", "did you mean 'compression'?"),
+        ("[recipe]\nname='x'\nenv='Pendulum-v1'\n[oracle]\nzoo='z'\n[record]\npolicies=['oracle']\nepisodes=1\n"
+         "[label]\n[export]\ncpl_layout='rows'\n", "cpl_layout must be one of pairs, segments, got 'rows'"),
     ],
 )
 def test_bad_recipes_fail_before_running(tmp_path, text, fragment):

@@ -158,3 +158,34 @@ def test_train_options_layer_the_command_line_over_the_config_file_and_resume_ke
         train_options({"lr": 0.1}, None, resume=True)
     with pytest.raises(PplkitError, match="no step budget given"):
         train_options({"env": "Pendulum-v1"})
+
+
+def test_render_and_export_options_come_from_their_configs_on_the_command_line_and_in_recipes(tmp_path):
+    from pplkit.export.config import ExportConfig
+    from pplkit.render.config import RenderConfig
+
+    tree = command_tree()
+    for field in option_fields(RenderConfig):
+        assert (field.info.flags(field.name) in tree["render"]) == field.info.cli, field.name
+    used = {"export hdf5": ("reference_episodes", "reference_seed", "compression"),
+            "export minari": ("reference_episodes", "reference_seed", "minari_jpeg"),
+            "export cpl": ("cpl_layout", "cpl_compress")}
+    for command, names in used.items():
+        for field in option_fields(ExportConfig):
+            assert (field.info.flags(field.name) in tree[command]) == (field.name in names), (command, field.name)
+    # the same value refused the same way: on the command line by its flag, in a recipe by its key
+    cli = runner.invoke(app, ["export", "hdf5", str(tmp_path / "l.h5"), "--out", str(tmp_path / "d.h5"),
+                              "--reference-episodes", "0"])
+    assert cli.exit_code == 2 and cli.output.startswith("error: --reference-episodes must be positive, got 0 (the command line)")
+    cli = runner.invoke(app, ["render", str(tmp_path / "r.h5"), "--out", str(tmp_path / "i.h5"), "--quality", "best"])
+    assert cli.exit_code == 2 and cli.output.startswith("error: --quality must be one of fast, full, got 'best' (the command line)")
+    recipe = tmp_path / "r.toml"
+    body = ('[recipe]\nname = "r"\nenv = "button-press-v3"\n[oracle]\nzoo = "z"\n[record]\npolicies = ["oracle"]\n'
+            'episodes = 1\n[label]\nscores = "reward"\nsegments = 4\nsegment_length = 5\n{rest}')
+    for rest, message in [("[export]\nreference_episodes = 0\n", "error: reference_episodes must be positive, got 0 ([export] of "),
+                          ('[images]\nquality = "best"\n', "error: quality must be one of fast, full, got 'best' ([images] of "),
+                          ("[images]\nprocesses = 0\n", "error: processes must be ≥ 1, got 0 ([images] of ")]:
+        recipe.write_text(body.format(rest=rest))
+        result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
+        assert result.exit_code == 2 and result.output.startswith(message), result.output
+    assert not (tmp_path / "out").exists() and not (tmp_path / "d.h5").exists()

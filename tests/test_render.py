@@ -66,3 +66,60 @@ def test_an_unusable_backend_is_refused_with_its_reason(monkeypatch):
         backend.choose_backend()
     assert "egl: cannot open display; osmesa: cannot open display" in str(info.value)
     assert "apt-get install libosmesa6" in info.value.hint
+
+
+def _views(out_path: str) -> None:
+    """Child process: one drawer-open-v3 state drawn from corner2, the cpl preset, and with the goal hidden."""
+    from pplkit.envs import describe_env, make_env
+    from pplkit.render.frames import CAMERA_PRESETS, FrameRenderer, RenderSettings
+
+    desc = describe_env("drawer-open-v3", seed=0)
+    gl = os.environ["MUJOCO_GL"]
+    frames, attrs = {}, {}
+    for name, settings in {"corner2": RenderSettings(size=64, camera="corner2", backend=gl),
+                           "cpl": RenderSettings(size=64, camera="cpl", backend=gl),
+                           "cpl_hidden": RenderSettings(size=64, camera="cpl", backend=gl, hide_goal=True)}.items():
+        env = make_env(desc)
+        obs, _ = env.reset()
+        model = env.unwrapped.model
+        cam = model.camera("corner2").id
+        frames[name] = FrameRenderer(env, settings).render_current()
+        # only what is drawn changed: the physics gives the same next observation
+        nxt = env.step(np.zeros(4, np.float32))[0]
+        attrs[name] = {"fovy": float(model.cam_fovy[cam]), "pos": model.cam_pos[cam].tolist(),
+                       "goal_alpha": float(model.site_rgba[model.site("goal").id, 3]), "obs": obs.tolist(),
+                       "next": nxt.tolist(), "preset": settings.camera in CAMERA_PRESETS}
+    np.savez(out_path, **frames, attrs=json.dumps(attrs))
+
+
+def test_the_cpl_view_zooms_corner2_and_hiding_the_goal_changes_only_the_picture(render_backend, tmp_path):
+    env = {**os.environ, **backend.backend_environment(render_backend)}
+    out = tmp_path / "views.npz"
+    code = f"from tests.test_render import _views; _views({json.dumps(str(out))})"
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    data = np.load(out)
+    attrs = json.loads(str(data["attrs"]))
+    # corner2 as the model has it; the preset moves and zooms it as CPL's image envs do
+    assert attrs["corner2"]["fovy"] == 60.0 and attrs["corner2"]["pos"] == pytest.approx([1.3, -0.2, 1.1])
+    assert attrs["cpl"]["fovy"] == 20.0 and attrs["cpl"]["pos"] == pytest.approx([1.5, -0.35, 1.1])
+    assert attrs["cpl"]["goal_alpha"] == 1.0 and attrs["cpl_hidden"]["goal_alpha"] == 0.0
+    assert not np.array_equal(data["corner2"], data["cpl"])
+    # stored bottom row first, as CPL's mujoco_py images: the table (brown, top of corner2's view) is at the bottom
+    for name in ("corner2", "cpl"):
+        assert data[name].dtype == np.uint8 and data[name].shape == (64, 64, 3) and data[name].flags.c_contiguous
+    light = {name: data[name].mean(axis=-1) for name in ("corner2", "cpl")}  # the floor is light, the table dark
+    assert light["cpl"][:16].mean() > light["cpl"][-16:].mean() + 40  # CPL's: floor at the top, table at the bottom
+    changed = np.any(data["cpl"] != data["cpl_hidden"], axis=-1)  # the goal marker: a few pixels, not the scene
+    assert 0 < changed.sum() < 0.05 * changed.size
+    for name in ("cpl", "cpl_hidden"):
+        assert attrs[name]["obs"] == attrs["corner2"]["obs"] and attrs[name]["next"] == attrs["corner2"]["next"]
+
+
+def test_render_settings_record_the_preset_in_provenance():
+    from pplkit.render.frames import RenderSettings
+
+    attrs = RenderSettings(size=64, camera="cpl", hide_goal=True).to_attrs()
+    assert attrs["hide_goal"] is True
+    assert attrs["camera_preset"] == {"camera": "corner2", "fovy": 20.0, "pos": (1.5, -0.35, 1.1), "flip_rows": True}
+    assert "camera_preset" not in RenderSettings(camera="corner").to_attrs()

@@ -223,10 +223,13 @@ def test_bad_input_is_one_error_line_and_exit_2(files, render_backend, tmp_path)
         (["render", rollouts, "--out", tmp_path], "is a folder"),
         (["render", rollouts, "--out", tmp_path / "missing" / "a.h5"], "does not exist — create it first"),
         (["render", tmp_path / "nothing.h5", "--out", tmp_path / "a.h5"], "rollouts file"),
-        (["render", rollouts, "--size", "0", "--out", tmp_path / "a.h5"], "image size 0 must be an integer in 1..1024"),
-        (["render", rollouts, "--quality", "best", "--out", tmp_path / "a.h5"], "unknown quality 'best'"),
-        (["render", rollouts, "--backend", "vulkan", "--out", tmp_path / "a.h5"], "unknown render backend 'vulkan'"),
-        (["render", rollouts, "--processes", "0", "--out", tmp_path / "a.h5"], "processes must be a positive integer"),
+        (["render", rollouts, "--size", "0", "--out", tmp_path / "a.h5"], "--size must be in [1, 1024], got 0"),
+        (["render", rollouts, "--quality", "best", "--out", tmp_path / "a.h5"], "--quality must be one of fast, full, got 'best'"),
+        (["render", rollouts, "--backend", "vulkan", "--out", tmp_path / "a.h5"], "--backend must be one of egl, osmesa, got 'vulkan'"),
+        (["render", rollouts, "--processes", "0", "--out", tmp_path / "a.h5"], "--processes must be ≥ 1, got 0"),
+        (["render", rollouts, "--camera", "", "--out", tmp_path / "a.h5"], "the camera name is empty"),
+        (["record", "--policies", "random", "--env", "Pendulum-v1", "--episodes", "1", "--render", "0", "--out",
+          tmp_path / "b.h5"], "size must be in [1, 1024], got 0 (--render / --camera)"),
         (["render", files / "images.h5", "--out", tmp_path / "a.h5"], "is a images file; expected a rollouts"),
         (["record", "--policies", "random", "--env", "Pendulum-v1", "--episodes", "1", "--camera", "corner", "--out",
           tmp_path / "b.h5"], "--camera applies to --render"),
@@ -268,11 +271,12 @@ def _images_recipe(path: Path, images: str, env: str = "button-press-v3") -> Pat
 
 
 @pytest.mark.parametrize("images, fragment", [
-    ('[images]\nsteps = "some"', "steps = 'some' in [images]"),
-    ("[images]\nsize = 0", "image size 0 must be an integer"),
+    ('[images]\nsteps = "some"', "steps must be one of all, segments, got 'some' ([images]"),
+    ("[images]\nsize = 0", "size must be in [1, 1024], got 0 ([images]"),
     ("[images]\nsise = 64", "did you mean 'size'?"),
-    ('[images]\nquality = "best"', "unknown quality 'best'"),
-    ('[images]\nsize = "big"', "size = 'big' in [images]"),
+    ('[images]\nquality = "best"', "quality must be one of fast, full, got 'best'"),
+    ('[images]\nhide_goal = 1', "hide_goal = 1 is not true or false"),
+    ('[images]\nsize = "big"', "size = 'big' is not an integer ([images]"),
 ])
 def test_a_recipe_with_bad_images_options_is_refused_before_running(tmp_path, images, fragment):
     from pplkit.build.recipe import load_recipe

@@ -311,31 +311,31 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
     images_sum = ""
     if recipe.images:
         images_path = out / "images.h5"
-        im = dict(recipe.images)
-        segments = im.get("steps", "all") == "segments"
+        im = recipe.render_config()
+        segments = im.steps == "segments"
 
         def render_images(resumable: bool) -> None:
             import os
 
             from pplkit.record.journal import journal_dir
-            from pplkit.render.rollouts import render_rollouts, settings_for
+            from pplkit.render.rollouts import render_rollouts
 
             assert images_path is not None
             journal = journal_dir(images_path)
             resume = resumable and journal.exists()
             if journal.exists() and not resume:
                 shutil.rmtree(journal)  # a journal of other options (or --force): start over
-            settings = settings_for(im.get("size", 64), im.get("camera", "corner"), im.get("quality", "fast"),
-                                    im.get("backend"))
+            settings = im.settings()
             say(f"images: {settings.size}×{settings.size} from {settings.camera}, "
                 f"{'the labelled segments' if segments else 'every step'} → {images_path}{' (resuming)' if resume else ''}")
             render_rollouts(rollouts_path, images_path, settings, labels_path=labels_path if segments else None,
-                            processes=int(im.get("processes", min(2, os.cpu_count() or 1))), resume=resume,
+                            processes=im.processes if "processes" in recipe.images else min(im.processes, os.cpu_count() or 1),
+                            resume=resume,
                             executor=executor if executor is not None and not executor.in_process else None,
                             progress=progress("images") if progress else None,
                             command=f"pplkit build {recipe.path} (images)")
 
-        image_key = {k: v for k, v in im.items() if k != "processes"}  # processes do not change the file
+        image_key = {k: v for k, v in recipe.images.items() if k != "processes"}  # processes do not change the file
         images_sum = stages.run("images", _key("images", image_key, {"rollouts.h5": rollouts_sum,
                                                                     "labels.h5": labels_sum if segments else ""}),
                                 lambda: {"images.h5": content_checksum(images_path) or ""}, render_images)["images.h5"]
@@ -345,8 +345,9 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
         return result()
 
     # ---- export
-    exp = dict(recipe.export)
-    formats = list(exp.get("formats", ["hdf5"]))
+    exp = dict(recipe.export) or {"formats": ["hdf5"]}  # the stage key: the section as written
+    export_config = recipe.export_config()
+    formats = list(export_config.formats)
     targets = {
         "hdf5": out / "dataset.h5",
         "cpl": out / "dataset.cpl.npz",
@@ -357,20 +358,26 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
     def export(resumable: bool) -> None:
         from pplkit.export import export_cpl, export_hdf5, export_minari, export_pt
 
+        frames = {} if images_path is None else {"images": images_path}  # hdf5, cpl and minari carry them
         for fmt in formats:
             say(f"export: {fmt} → {targets[fmt]}")
             if fmt == "hdf5":
-                export_hdf5(labels_path, targets[fmt], rollouts=rollouts_path, reference_episodes=exp.get("reference_episodes"),
-                            compression=exp.get("compression"), command=f"pplkit build {recipe.path} (export)",
-                            oracle=zoo_dir, oracle_policy=oracle_key, **_images_argument(export_hdf5, images_path, say))
+                export_hdf5(labels_path, targets[fmt], rollouts=rollouts_path,
+                            reference_episodes=export_config.reference_episodes, reference_seed=export_config.reference_seed,
+                            compression=export_config.compression, command=f"pplkit build {recipe.path} (export)",
+                            oracle=zoo_dir, oracle_policy=oracle_key, **frames)
             elif fmt == "cpl":
-                export_cpl(labels_path, targets[fmt], rollouts=rollouts_path, layout=exp.get("cpl_layout", "pairs"),
-                           **_images_argument(export_cpl, images_path, say))
+                export_cpl(labels_path, targets[fmt], rollouts=rollouts_path, layout=export_config.cpl_layout,
+                           compress=export_config.cpl_compress, **frames)
             elif fmt == "pt":
+                if frames:
+                    say(f"warning: Preference-Transformer arrays hold no images: {images_path} is not in {targets[fmt]}")
                 export_pt(labels_path, targets[fmt], rollouts=rollouts_path)
             elif fmt == "minari":
                 export_minari(labels_path, recipe.name, root=targets[fmt], rollouts=rollouts_path, force=True,
-                              oracle=zoo_dir, oracle_policy=oracle_key, **_images_argument(export_minari, images_path, say))
+                              reference_episodes=export_config.reference_episodes,
+                              reference_seed=export_config.reference_seed, oracle=zoo_dir, oracle_policy=oracle_key,
+                              jpeg=export_config.minari_jpeg, **frames)
 
     # the reference scores come from the zoo's oracle (the only checkpoint export may open)
     stages.run("export", _key("export", {**exp, "oracle": oracle_key}, {"labels.h5": labels_sum, "rollouts.h5": rollouts_sum,
@@ -471,23 +478,6 @@ def install_run(files: dict[str, bytes], folder: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_output(path) as tmp:
             tmp.write_bytes(files[rel])
-
-
-def _images_argument(export_fn: Callable[..., Any], images: Path | None, say: Notify) -> dict[str, Any]:
-    """``{"images": path}`` for an exporter that carries images, else ``{}``.
-
-    HAND-OFF (issue 17): the exporters take ``images=PATH`` (an images file of the labels'
-    rollouts, ``pplkit export hdf5 --images``); until an exporter has that argument, the
-    build says so and exports without images.
-    """
-    import inspect
-
-    if images is None:
-        return {}
-    if "images" in inspect.signature(export_fn).parameters:
-        return {"images": images}
-    say(f"warning: {export_fn.__name__} does not carry images yet: {images} is not in its output")
-    return {}
 
 
 def _required(checksum: str | None, what: str, path: Path, stage: str) -> str:

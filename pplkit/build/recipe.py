@@ -50,10 +50,7 @@ from pplkit.options import options_from_mapping
 
 SECTIONS = ("recipe", "oracle", "record", "label", "images", "export")
 RECIPE_KEYS = ("name", "description", "env", "seed")
-EXPORT_KEYS = ("formats", "reference_episodes", "compression", "cpl_layout")
-IMAGES_KEYS = ("size", "camera", "steps", "quality", "backend", "processes")
-IMAGE_STEPS = ("all", "segments")
-EXPORT_FORMATS = ("hdf5", "cpl", "pt", "minari")
+DEFAULT_RENDER_PROCESSES = 2  # a build renders with 2 processes unless [images] says otherwise
 
 
 @dataclasses.dataclass
@@ -65,8 +62,8 @@ class Recipe:
         name, description, env, seed: the ``[recipe]`` header.
         oracle: ``{"zoo": Path}`` to use a trained zoo, or training options for ``TrainConfig``.
         record, label, export: the options of each stage (keys with ``_``).
-        images: the ``[images]`` options (``size``, ``camera``, ``steps``, ``quality``,
-            ``backend``, ``processes``); empty = no images.
+        images: the ``[images]`` options (:class:`pplkit.render.config.RenderConfig`'s keys);
+            empty = no images.
     """
 
     path: Path
@@ -105,6 +102,21 @@ class Recipe:
         options = {**self.record, "seed": self.seed}
         return RecordConfig(**options_from_mapping(RecordConfig, options, f"[record] of {self.path}"))
 
+    def render_config(self) -> Any:
+        """The ``RenderConfig`` of the images stage (``None`` without ``[images]``)."""
+        if not self.images:
+            return None
+        from pplkit.render.config import RenderConfig
+
+        options = {"processes": DEFAULT_RENDER_PROCESSES, **self.images}
+        return RenderConfig(**options_from_mapping(RenderConfig, options, f"[images] of {self.path}"))
+
+    def export_config(self) -> Any:
+        """The ``ExportConfig`` of the export stage."""
+        from pplkit.export.config import ExportConfig
+
+        return ExportConfig(**options_from_mapping(ExportConfig, self.export, f"[export] of {self.path}"))
+
     def label_config(self) -> Any:
         """The ``LabelConfig`` of the label stage."""
         from pplkit.label.labeller import LabelConfig
@@ -115,12 +127,11 @@ class Recipe:
 
 
 # The type of every value of the recipe sections that have no option schema yet (checked by
-# load_recipe before anything runs; [oracle] and [label] are checked by TrainConfig's and
-# LabelConfig's schemas, pplkit.options):
+# load_recipe before anything runs; [oracle], [record], [label], [images] and [export] are
+# checked by TrainConfig's, RecordConfig's, LabelConfig's, RenderConfig's and ExportConfig's
+# schemas, pplkit.options):
 # "int", "float" (an int is fine), "str", "str-list" (a list of strings), "str|str-list",
 # "weights" (a table of id = number), "str|bool".
-EXPORT_TYPES = {"formats": "str-list", "reference_episodes": "int", "compression": "str", "cpl_layout": "str"}
-IMAGES_TYPES = {"size": "int", "camera": "str", "steps": "str", "quality": "str", "backend": "str", "processes": "int"}
 RECIPE_TYPES = {"name": "str", "description": "str", "env": "str", "seed": "int"}
 _TYPE_WORDS = {"int": "an integer", "float": "a number", "str": "a string", "str-list": "a list of strings",
                "str|str-list": "a string or a list of strings", "weights": "a table of policy id = number"}
@@ -229,13 +240,9 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
     record = _normalize(data["record"], f"[record] of {path}")  # checked by RecordConfig's option schema
     label = _normalize(data["label"], f"[label] of {path}")
     check_types(label, {"oracle": "str"}, f"[label] of {path}")  # the rest: LabelConfig's option schema
-    export = _normalize(data.get("export", {"formats": ["hdf5"]}), f"[export] of {path}")
-    _check_keys(export, EXPORT_KEYS, f"[export] of {path}")
-    check_types(export, EXPORT_TYPES, f"[export] of {path}")
+    export = _normalize(data.get("export", {}), f"[export] of {path}")  # checked by ExportConfig's option schema
 
-    images = _normalize(data.get("images", {}), f"[images] of {path}")
-    _check_keys(images, IMAGES_KEYS, f"[images] of {path}")
-    check_types(images, IMAGES_TYPES, f"[images] of {path}")
+    images = _normalize(data.get("images", {}), f"[images] of {path}")  # checked by RenderConfig's option schema
 
     recipe = Recipe(path=path, name=header["name"], description=str(header.get("description", "")), env=header["env"],
                     seed=seed, oracle=oracle, record=record, label=label, export=export, images=images)
@@ -263,9 +270,7 @@ def check_recipe(recipe: Recipe) -> None:
         raise PplkitError(f"[label] segment_length {label.segment_length} of {where} is longer than an episode "
                           f"({horizon} steps{', set by [record] max_episode_steps' if recipe.record.get('max_episode_steps') else ''})",
                           f"use segment_length ≤ {horizon}")
-    formats = recipe.export.get("formats", ["hdf5"])
-    if not isinstance(formats, list) or not all(f in EXPORT_FORMATS for f in formats):
-        raise PplkitError(f"[export] formats {formats!r} of {where}", f"use a list of {', '.join(EXPORT_FORMATS)}")
+    recipe.export_config().check()
     if recipe.images:
         check_images(recipe)
 
@@ -273,17 +278,11 @@ def check_recipe(recipe: Recipe) -> None:
 def check_images(recipe: Recipe) -> None:
     """Check ``[images]``: the settings ``pplkit render`` would check, and a MuJoCo env (it needs states)."""
     from pplkit.envs import is_metaworld_task
-    from pplkit.render.rollouts import settings_for
 
     where = f"[images] of {recipe.path}"
-    im = recipe.images
-    steps = im.get("steps", "all")
-    if steps not in IMAGE_STEPS:
-        raise PplkitError(f"steps = {steps!r} in {where}", f"use one of {', '.join(IMAGE_STEPS)}")
-    if im.get("processes", 1) < 1:
-        raise PplkitError(f"processes = {im['processes']} in {where} must be at least 1", "e.g. processes = 2")
+    config = recipe.render_config()
     try:
-        settings_for(im.get("size", 64), im.get("camera", "corner"), im.get("quality", "fast"), im.get("backend"))
+        config.check()
     except PplkitError as exc:
         raise PplkitError(f"{where}: {exc.what}", exc.hint) from exc
     if not is_metaworld_task(recipe.env) and recipe.env.split("-")[0] not in MUJOCO_GYM_TASKS:

@@ -126,7 +126,7 @@ class LabelConfig:
     policy_label_noise: float | None = option(None, help="σ of the Gaussian noise on log-probs (--policy-labels noisy).")
     batch_size: int = option(65536, help="(state, action) pairs per critic forward pass.")
     compression: str | None = option(None, parse=compression_or_none, choices=("none", "gzip", "lzf"),
-                                     help="HDF5 compression: none, gzip or lzf [none].")
+                                     help="HDF5 compression: none (default), gzip or lzf.")
     truncation_tail: str = option(
         DEFAULT_TAIL, help="policy-regret's KL after a time limit: bootstrap (mean KL of the episode's last steps / "
                            "(1 − γ)) or zero (dropped).")

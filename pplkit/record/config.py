@@ -60,7 +60,7 @@ class RecordConfig:
     num_envs: int = option(8, positive=True, help="Envs stepped together in this process, one batched forward per step.",
                            hint="pass --num-envs 8 (envs stepped together)")
     compression: str | None = option(None, parse=compression_or_none, choices=("none", "gzip", "lzf"),
-                                     help="HDF5 compression: none | gzip | lzf [none].")
+                                     help="HDF5 compression: none (default), gzip or lzf.")
     sim_state: bool = option(True, help="Store each step's simulator state (MuJoCo envs), so steps can be restored and "
                                         "rendered.")
 

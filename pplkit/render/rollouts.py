@@ -37,7 +37,8 @@ import numpy as np
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor, Unit
 from pplkit.record.journal import Journal
-from pplkit.render.backend import BACKENDS, choose_backend
+from pplkit.render.backend import choose_backend
+from pplkit.render.config import RenderConfig
 from pplkit.render.coverage import Coverage, every_step, given_steps, labelled_steps
 from pplkit.render.frames import RenderSettings
 from pplkit.render.units import RenderJob, render_unit, worker_pool
@@ -47,9 +48,7 @@ from pplkit.storage.images import Frames, write_images
 
 UNIT_FRAMES = 512  # frames per unit at most (about one Meta-World episode; 6 MB at 64×64)
 MIN_UNITS = 16  # at least this many units where there are as many episodes (balance, little lost to a kill)
-MAX_SIZE = 1024
 JOURNAL_FORMAT = 1
-QUALITIES = ("fast", "full")
 
 
 @dataclasses.dataclass
@@ -102,21 +101,6 @@ class RenderResult:
         """Bytes of the file per frame (final observations included)."""
         total = self.n_frames + self.n_final
         return self.file_bytes / total if total else float("nan")
-
-
-def settings_for(size: int = 64, camera: str = "corner", quality: str = "fast",
-                 backend: str | None = None) -> RenderSettings:
-    """:class:`RenderSettings` from the CLI's words, checked (``backend`` None/"" = chosen later)."""
-    if isinstance(size, bool) or not isinstance(size, int) or not 1 <= size <= MAX_SIZE:
-        raise PplkitError(f"image size {size!r} must be an integer in 1..{MAX_SIZE}", "pass e.g. --size 64 (CPL's)")
-    if quality not in QUALITIES:
-        raise PplkitError(f"unknown quality {quality!r}", f"use one of {', '.join(QUALITIES)} (fast: no shadows, "
-                                                          "reflections or multisampling)")
-    if backend and backend not in BACKENDS:
-        raise PplkitError(f"unknown render backend {backend!r}", f"use one of {', '.join(BACKENDS)}")
-    if not camera:
-        raise PplkitError("the camera name is empty", "pass e.g. --camera corner")
-    return RenderSettings(size=size, camera=camera, fast=quality == "fast", backend=backend or "")
 
 
 def split_units(episode_rows: list[np.ndarray], final: bool, unit_frames: int = UNIT_FRAMES,
@@ -223,9 +207,9 @@ def render_rollouts(
     rollouts_path, out = Path(rollouts_path), Path(out_path)
     if steps is not None and labels_path is not None:
         raise PplkitError("give the steps to render or a labels file, not both")
-    if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
+    if isinstance(processes, bool) or not isinstance(processes, int):
         raise PplkitError(f"processes must be a positive integer, got {processes!r}", "pass e.g. --processes 2")
-    settings = settings_for(settings.size, settings.camera, "fast" if settings.fast else "full", settings.backend)
+    RenderConfig.of(settings, processes).check()
     if not rollouts_path.is_file():
         raise PplkitError(f"rollouts file {rollouts_path} does not exist", "check the path")
     check_output_path(out)
@@ -374,5 +358,5 @@ def _run(jobs: list[RenderJob], keep: Callable[[RenderJob, dict[str, np.ndarray]
                 keep(job, arrays)
 
 
-__all__ = ["MAX_SIZE", "MIN_UNITS", "QUALITIES", "UNIT_FRAMES", "RenderProgress", "RenderResult", "render_rollouts",
-           "settings_for", "split_units"]
+__all__ = ["MIN_UNITS", "UNIT_FRAMES", "RenderProgress", "RenderResult", "render_rollouts",
+           "split_units"]
