@@ -32,8 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from pplkit.envs import EnvDescription, make_env, step_success
+from pplkit.envs import EnvDescription, make_env
 from pplkit.errors import PplkitError
+from pplkit.rollout import run_episodes
 from pplkit.storage.rollouts import Rollouts
 
 DEFAULT_EPISODES = 10
@@ -111,25 +112,18 @@ def from_rollouts(r: Rollouts, policy_rows: list[int], label: str, n: int | None
                     episode_ids=[int(e) for e in episodes])
 
 
-def run_episodes(desc: EnvDescription, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int,
-                 has_success: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    """Returns ``(E,)`` and successes ``(E,)`` of ``episodes`` episodes of ``act`` in a fresh env."""
+def reference_episodes(desc: EnvDescription, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int,
+                       has_success: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Returns ``(E,)`` and successes ``(E,)`` of ``episodes`` episodes of ``act`` in one fresh env."""
     env = make_env(desc.with_seed(seed))
-    returns = np.zeros(episodes)
-    success = np.zeros(episodes, dtype=bool)
+    # Gymnasium envs are seeded per reset; Meta-World by construction (reset ignores it).
+    seeded = desc.source == "gymnasium"
     try:
-        for e in range(episodes):
-            # Gymnasium envs are seeded per reset; Meta-World by construction (reset ignores it).
-            obs, _ = env.reset(seed=seed + e if desc.source == "gymnasium" else None)
-            for _ in range(MAX_EPISODE_STEPS):
-                obs, rew, term, trunc, info = env.step(act(obs))
-                returns[e] += float(rew)
-                success[e] |= step_success(info)
-                if term or trunc:
-                    break
+        stats = run_episodes([env], episodes, lambda obs, _: np.stack([act(o) for o in obs]),
+                             lambda _, k: env.reset(seed=seed + k if seeded else None)[0], max_steps=MAX_EPISODE_STEPS)
     finally:
         env.close()
-    return returns, (success if has_success else None)
+    return stats.returns, (stats.successes if has_success else None)
 
 
 def _random_actor(action_space: Any, seed: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -186,7 +180,7 @@ def reference_scores(r: Rollouts, provenance: dict[str, Any], *, episodes: int |
     else:
         n = episodes
     if random_ref is None:
-        returns, success = run_episodes(r.env, _random_actor(r.action_space, seed), n, seed, r.has_success)
+        returns, success = reference_episodes(r.env, _random_actor(r.action_space, seed), n, seed, r.has_success)
         random_ref = _summary(returns, success, policy="uniform-random", source="env", seed=seed)
     if oracle_ref is None:
         if oracle is None:
@@ -200,7 +194,7 @@ def reference_scores(r: Rollouts, provenance: dict[str, Any], *, episodes: int |
             if identity["sha256"] and loaded.sha256 and loaded.sha256 != identity["sha256"]:
                 notes.append(f"the oracle given ({loaded.id}, sha256 {loaded.sha256[:16]}…) is not the labels' oracle "
                              f"({identity['id'] or '?'}, sha256 {identity['sha256'][:16]}…)")
-            returns, success = run_episodes(r.env, _oracle_actor(loaded.model), n, seed, r.has_success)
+            returns, success = reference_episodes(r.env, _oracle_actor(loaded.model), n, seed, r.has_success)
             oracle_ref = _summary(returns, success, policy=loaded.id, source="env", seed=seed, deterministic=True,
                                   checkpoint_sha256=loaded.sha256, oracle_action=ORACLE_ACTION)
     return {

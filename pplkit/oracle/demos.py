@@ -28,8 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from pplkit.envs import EnvDescription, make_env, step_success
+from pplkit.envs import EnvDescription, make_env
 from pplkit.errors import PplkitError
+from pplkit.rollout import run_episodes
 
 DEMO_SEED_OFFSET = 30_000  # demo episodes: env seeded seed + 30_000, noise rng likewise
 DEFAULT_DEMO_NOISE = (0.0, 0.3)
@@ -130,30 +131,29 @@ def collect_scripted_demos(desc: EnvDescription, episodes: int, noise: tuple[flo
     expert = scripted_policy(desc.env_id)  # raises outside Meta-World: no scripted expert there
     env = make_env(desc.with_seed(seed))
     rng = np.random.default_rng(seed)
-    obs_l, next_l, act_l, rew_l, done_l, succ, sig = [], [], [], [], [], [], []
+    sigmas = [float(noise[k * len(noise) // episodes]) for k in range(episodes)]
+    obs_l, next_l, act_l, rew_l, done_l = [], [], [], [], []
+
+    def act(obs: np.ndarray, episode: np.ndarray) -> np.ndarray:
+        action = scripted_action(expert, obs[0])
+        sigma = sigmas[int(episode[0])]
+        if sigma > 0:
+            action = np.clip(action + sigma * rng.standard_normal(action.shape), -1.0, 1.0)
+        return action[None]
+
+    def keep(k: int, obs: np.ndarray, action: np.ndarray, nxt: np.ndarray, reward: float, term: bool, trunc: bool,
+             info: dict) -> None:
+        obs_l.append(obs)
+        next_l.append(nxt)
+        act_l.append(action)
+        rew_l.append(reward)
+        done_l.append(term)
+
     try:
-        for k in range(episodes):
-            sigma = float(noise[k * len(noise) // episodes])
-            obs, _ = env.reset()
-            success = False
-            while True:
-                action = scripted_action(expert, obs)
-                if sigma > 0:
-                    action = np.clip(action + sigma * rng.standard_normal(action.shape), -1.0, 1.0)
-                nxt, reward, term, trunc, info = env.step(action)
-                obs_l.append(obs)
-                next_l.append(nxt)
-                act_l.append(action)
-                rew_l.append(reward)
-                done_l.append(bool(term))
-                success |= step_success(info)
-                obs = nxt
-                if term or trunc:
-                    break
-            succ.append(success)
-            sig.append(sigma)
+        stats = run_episodes([env], episodes, act, lambda i, k: env.reset()[0], on_step=keep)
     finally:
         env.close()
+    succ, sig = stats.successes, sigmas
     low, high = env.action_space.low, env.action_space.high
     demos = Demos(
         observations=np.asarray(obs_l, dtype=np.float32),

@@ -25,7 +25,8 @@ import numpy as np
 import torch
 
 from pplkit.distributions import squashed_sample
-from pplkit.envs import EnvDescription, has_success_signal, make_env, step_success
+from pplkit.envs import EnvDescription, has_success_signal, make_env
+from pplkit.rollout import run_episodes
 
 MAX_POOL_ENVS = 10  # Meta-World envs cost ~0.6 s each to build; 10 in lockstep amortise the forward
 
@@ -139,47 +140,19 @@ class EvalPool:
         self._build(n)
         envs = self._envs[:n]
         gen = torch.Generator().manual_seed(self.seed if noise_seed is None else int(noise_seed))
-        stop = stop_at_success and self.success_signal
-        # episodes per env: env i runs episodes i, i + n, i + 2n, ...
-        todo = np.array([len(range(i, episodes, n)) for i in range(n)])
-        returns: list[list[float]] = [[] for _ in range(n)]
-        successes: list[list[bool]] = [[] for _ in range(n)]
-        lengths: list[list[int]] = [[] for _ in range(n)]
-        obs = np.stack([self._restart(env, i) for i, env in enumerate(envs)])
-        ep_ret = np.zeros(n)
-        ep_len = np.zeros(n, dtype=np.int64)
-        ep_succ = np.zeros(n, dtype=bool)
-        active = todo > 0
+
+        def reset(i: int, k: int) -> np.ndarray:  # the pool's episode i first, then plain resets
+            return self._restart(envs[i], i) if k < n else envs[i].reset()[0]
+
         policy = model.policy
         was_training = policy.training
         policy.set_training_mode(False)
         try:
-            while active.any():
-                idx = np.flatnonzero(active)
-                actions = _act(policy, obs[idx], deterministic, gen)
-                for j, i in enumerate(idx):
-                    o, r, term, trunc, info = envs[i].step(actions[j])
-                    ep_ret[i] += float(r)
-                    ep_len[i] += 1
-                    ep_succ[i] |= step_success(info)
-                    if term or trunc or (stop and ep_succ[i]):
-                        returns[i].append(float(ep_ret[i]))
-                        successes[i].append(bool(ep_succ[i]))
-                        lengths[i].append(int(ep_len[i]))
-                        ep_ret[i], ep_len[i], ep_succ[i] = 0.0, 0, False
-                        todo[i] -= 1
-                        if todo[i] > 0:
-                            o, _ = envs[i].reset()
-                        else:
-                            active[i] = False
-                    obs[i] = o
+            stats = run_episodes(envs, episodes, lambda obs, _: _act(policy, obs, deterministic, gen), reset,
+                                 stop_at_success=stop_at_success and self.success_signal)
         finally:
             policy.set_training_mode(was_training)
-        # back to episode order k = i + n * round
-        order = sorted((i + n * r, i, r) for i in range(n) for r in range(len(returns[i])))
-        ret = np.array([returns[i][r] for _, i, r in order], dtype=np.float64)
-        succ = np.array([successes[i][r] for _, i, r in order], dtype=bool)
-        lens = np.array([lengths[i][r] for _, i, r in order], dtype=np.int64)
+        ret, succ, lens = stats.returns, stats.successes, stats.lengths
         success_rate = float(succ.mean()) if self.success_signal else None
         mean_return = float(ret.mean())
         return EvalResult(
