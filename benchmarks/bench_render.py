@@ -15,8 +15,10 @@ Bars (benchmarks/README.md): pplkit with 1 process ≥ 0.8 × bare; with 2 proce
 frame on disk against the 12,288 raw bytes of a 64×64 RGB frame, and whether pplkit's frames
 equal the bare loop's bit for bit.
 
-Run: ``python -m benchmarks.bench_render [--episodes 6] [--steps 500] [--rounds 2] [--quick]`` (about 5 minutes
-on 2 cores in software; ``--quick``: 4 episodes of 100 steps). The rounds alternate bare, 1 and 2 processes
+Run: ``python -m benchmarks.bench_render [--episodes 16] [--steps 500] [--rounds 2] [--quick]`` (about 7 minutes
+on 2 cores in software; ``--quick``: 4 episodes of 100 steps). A run has a fixed cost of about 1.5 s (workers
+started and importing MuJoCo, the images file assembled from the journal) that the bare loop does not pay: at
+6 episodes (3,006 frames) it is 10% of the 2-process wall clock, at 16 episodes 4%. The rounds alternate bare, 1 and 2 processes
 and the best of each is kept; frames per CPU second (driver and workers together) are printed beside
 frames/s, since a shared machine's load moves the wall clock but not the CPU a frame costs.
 """
@@ -96,7 +98,9 @@ def _cpu() -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--episodes", type=int, default=16,
+                        help="episodes to render (16 × 500 steps: 8,016 frames, so the run's fixed cost — workers "
+                             "starting, the file assembled — is a few percent of it, as in a real render job)")
     parser.add_argument("--steps", type=int, default=500, help="steps per episode (time limit; Meta-World's own is 500)")
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--camera", default="corner")
