@@ -338,3 +338,49 @@ def test_rendering_while_recording_is_refused_on_an_executor(tmp_path):
         record_rollouts("Pendulum-v1", random_behaviour(space), episodes=1, out=tmp_path / "r.h5", frames=Frames(),
                         executor=LocalExecutor())
     assert list(tmp_path.iterdir()) == []
+
+
+def _elsewhere_executor():
+    """An executor whose units run "elsewhere" (``in_process = False``, as Ray's), here one after another."""
+    from pplkit.executor import LocalExecutor
+
+    class Elsewhere(LocalExecutor):
+        in_process = False
+
+        def __init__(self) -> None:
+            super().__init__(parallelism=2)
+            self.names: list[str] = []
+
+        def run(self, units, on_result=None):
+            self.names += [u.name for u in units]
+            return super().run(units, on_result)
+
+    return Elsewhere()
+
+
+def test_units_on_an_executor_render_the_same_file_as_worker_processes(files, render_backend):
+    """The path `pplkit build --ray` takes: each unit (render_unit) runs where the executor puts it and returns
+    its frames; a unit in a process that has not chosen the backend renders in a child process of its own."""
+    from pplkit.render.frames import RenderSettings
+    from pplkit.render.rollouts import render_rollouts
+
+    settings = RenderSettings(size=64, camera="corner", backend=render_backend)
+    executor = _elsewhere_executor()
+    result = render_rollouts(files / "rollouts.h5", files / "units.h5", settings, executor=executor)
+    assert executor.names and all(name.startswith("render unit ") for name in executor.names)
+    assert result.n_units == len(executor.names) == 3 and result.rendered_frames == 63
+    with open_h5(files / "images.h5") as f:
+        assert result.content_sha256 == read_attr(f, "content_sha256")  # the workers' file, bit for bit
+
+
+def test_full_quality_renders_shadows_the_fast_settings_leave_out(files, render_backend, tmp_path):
+    from pplkit.render.frames import RenderSettings
+    from pplkit.render.rollouts import render_rollouts
+
+    fast = render_rollouts(files / "rollouts.h5", tmp_path / "fast.h5", RenderSettings(size=16, backend=render_backend),
+                           steps=[0, 7])
+    full = render_rollouts(files / "rollouts.h5", tmp_path / "full.h5",
+                           RenderSettings(size=16, fast=False, backend=render_backend), steps=[0, 7])
+    a, b = read_images(tmp_path / "fast.h5", lazy=False), read_images(tmp_path / "full.h5", lazy=False)
+    assert a.render["fast"] is True and b.render["fast"] is False and a.image.shape == b.image.shape == (2, 16, 16, 3)
+    assert not np.array_equal(a.image, b.image) and fast.content_sha256 != full.content_sha256
