@@ -26,7 +26,7 @@ from pplkit.label.critic import (
     value_batch_states,
 )
 from pplkit.record.policies import ActionScaler
-from pplkit.threads import torch_threads
+from pplkit.threads import compute_threads
 
 
 def estimate_steps(
@@ -91,13 +91,13 @@ def critic_chunks(n: int, per_batch: int, units: int) -> list[tuple[int, int]]:
 def values_unit(threads: int, model: Any, alpha: float, rollouts: Any, unit_actions: np.ndarray, steps: np.ndarray,
                 config: CriticConfig) -> np.ndarray:
     """:func:`evaluate_values` at ``steps`` as one (5, n) array, on ``threads`` torch threads (one unit)."""
-    with torch_threads(threads):
+    with compute_threads(threads):
         return np.stack(evaluate_values(model, alpha, rollouts.observations, unit_actions, steps, config))
 
 
 def kl_unit(threads: int, model: Any, rollouts: Any, steps: np.ndarray, config: CriticConfig) -> np.ndarray:
     """:func:`evaluate_kl` at ``steps``, (n,), on ``threads`` torch threads (one unit)."""
-    with torch_threads(threads):
+    with compute_threads(threads):
         return evaluate_kl(model, rollouts, steps, config)
 
 

@@ -64,7 +64,7 @@ from pplkit.oracle.milestones import EPS, Checkpoint, choose_milestones, milesto
 from pplkit.oracle.zoo import ZOO_FILE, Zoo, ZooEntry, load_zoo, write_zoo
 from pplkit.storage.atomic import atomic_output, output_lock
 from pplkit.storage.checksums import file_sha256
-from pplkit.threads import torch_threads
+from pplkit.threads import compute_threads
 
 RUN_FILE = "run.json"
 EVALS_FILE = "evals.jsonl"
@@ -740,7 +740,7 @@ def train_oracle(
             _clean_folder(out)
         if resume:
             _drop_partial_line(out / EVALS_FILE)
-        with torch_threads(config.threads):
+        with compute_threads(config.threads):
             return _train_locked(config, out, desc, milestones, resume, stored if resume else None, reporter, command)
 
 

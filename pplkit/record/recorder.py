@@ -67,7 +67,7 @@ from pplkit.storage.atomic import check_output_path
 from pplkit.storage.h5 import ArraySource, RowBlocks
 from pplkit.storage.images import Frames
 from pplkit.storage.rollouts import POLICY_KINDS, PolicyRecord, Rollouts, read_rollouts, write_rollouts
-from pplkit.threads import torch_threads
+from pplkit.threads import compute_threads
 
 NOISE_BLOCK = 256  # noise rows drawn per call from an episode's generator (fixed: part of the stream)
 METAWORLD_MAX_STEPS = 500  # Meta-World raises past its own path length
@@ -627,7 +627,7 @@ class _Recorder:
         """Record every wanted episode not already done."""
         for j in self.slots_needed():  # build the envs first (Meta-World: ~0.7 s each), outside the timed loop
             self._slot(j)
-        with torch_threads(1):
+        with compute_threads(1):
             self._t0 = time.perf_counter()
             cpu0 = time.process_time()
             for p in range(len(self.behaviours)):
