@@ -134,16 +134,22 @@ def test_record_options_come_from_record_config_on_the_command_line_and_in_recip
     cli = runner.invoke(app, ["record", "--env", "Pendulum-v1", "--policy", "random", "--episodes", "0",
                               "--out", str(tmp_path / "r.h5")])
     assert cli.exit_code == 2 and cli.output.startswith("error: --episodes must be positive, got 0 (the command line)")
-    recipe = tmp_path / "r.toml"
-    body = ('[recipe]\nname = "r"\nenv = "Pendulum-v1"\n[oracle]\nzoo = "z"\n[record]\npolicies = ["oracle"]\n{record}'
+    body = ('[recipe]\nname = "r"\nenv = "Pendulum-v1"\n[oracle]\nzoo = "z"\n[record]\npolicies = ["oracle"]\n{}'
             '[label]\nscores = "reward"\nsegments = 4\nsegment_length = 5\n')
-    for record, message in [("episodes = 0\n", "error: episodes must be positive, got 0 ([record] of "),
-                            ("episodes = 1\nseed = 3\n", "error: [record] of "),
-                            ("episodes = 1\nnoise = -1.0\n", "error: noise must be positive, got -1 ([record] of ")]:
-        recipe.write_text(body.format(record=record))
+    _refused_by_build(tmp_path, body, [("episodes = 0\n", "error: episodes must be positive, got 0 ([record] of "),
+                                       ("episodes = 1\nseed = 3\n", "error: [record] of "),
+                                       ("episodes = 1\nnoise = -1.0\n", "error: noise must be positive, got -1 ([record] of ")])
+    assert not (tmp_path / "r.h5").exists()
+
+
+def _refused_by_build(tmp_path, body: str, cases: list[tuple[str, str]]) -> None:
+    """Each ``(text, message)``: the recipe ``body.format(text)`` is refused by ``pplkit build`` with ``message``, nothing written."""
+    recipe = tmp_path / "r.toml"
+    for text, message in cases:
+        recipe.write_text(body.format(text))
         result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
         assert result.exit_code == 2 and result.output.startswith(message), result.output
-    assert not (tmp_path / "r.h5").exists() and not (tmp_path / "out").exists()
+    assert not (tmp_path / "out").exists()
 
 
 def test_train_options_layer_the_command_line_over_the_config_file_and_resume_keeps_the_run(tmp_path):
@@ -179,13 +185,10 @@ def test_render_and_export_options_come_from_their_configs_on_the_command_line_a
     assert cli.exit_code == 2 and cli.output.startswith("error: --reference-episodes must be positive, got 0 (the command line)")
     cli = runner.invoke(app, ["render", str(tmp_path / "r.h5"), "--out", str(tmp_path / "i.h5"), "--quality", "best"])
     assert cli.exit_code == 2 and cli.output.startswith("error: --quality must be one of fast, full, got 'best' (the command line)")
-    recipe = tmp_path / "r.toml"
     body = ('[recipe]\nname = "r"\nenv = "button-press-v3"\n[oracle]\nzoo = "z"\n[record]\npolicies = ["oracle"]\n'
-            'episodes = 1\n[label]\nscores = "reward"\nsegments = 4\nsegment_length = 5\n{rest}')
-    for rest, message in [("[export]\nreference_episodes = 0\n", "error: reference_episodes must be positive, got 0 ([export] of "),
-                          ('[images]\nquality = "best"\n', "error: quality must be one of fast, full, got 'best' ([images] of "),
-                          ("[images]\nprocesses = 0\n", "error: processes must be ≥ 1, got 0 ([images] of ")]:
-        recipe.write_text(body.format(rest=rest))
-        result = runner.invoke(app, ["build", str(recipe), "--out", str(tmp_path / "out")])
-        assert result.exit_code == 2 and result.output.startswith(message), result.output
-    assert not (tmp_path / "out").exists() and not (tmp_path / "d.h5").exists()
+            'episodes = 1\n[label]\nscores = "reward"\nsegments = 4\nsegment_length = 5\n{}')
+    _refused_by_build(tmp_path, body, [
+        ("[export]\nreference_episodes = 0\n", "error: reference_episodes must be positive, got 0 ([export] of "),
+        ('[images]\nquality = "best"\n', "error: quality must be one of fast, full, got 'best' ([images] of "),
+        ("[images]\nprocesses = 0\n", "error: processes must be ≥ 1, got 0 ([images] of ")])
+    assert not (tmp_path / "d.h5").exists()

@@ -44,13 +44,17 @@ def _live_and_restored(out_path: str) -> None:
     np.savez(out_path, live=np.stack(live), restored=np.stack(restored))
 
 
-def test_a_restored_state_renders_the_frame_rendered_live(render_backend, tmp_path):
+def _in_child(function: str, render_backend: str, out) -> np.lib.npyio.NpzFile:
+    """Run ``tests.test_render.<function>(out)`` in a fresh process on the backend (MuJoCo picks it at import)."""
     env = {**os.environ, **backend.backend_environment(render_backend)}
-    out = tmp_path / "frames.npz"
-    code = f"from tests.test_render import _live_and_restored; _live_and_restored({json.dumps(str(out))})"
+    code = f"from tests.test_render import {function}; {function}({json.dumps(str(out))})"
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
-    frames = np.load(out)
+    return np.load(out)
+
+
+def test_a_restored_state_renders_the_frame_rendered_live(render_backend, tmp_path):
+    frames = _in_child("_live_and_restored", render_backend, tmp_path / "frames.npz")
     live, restored = frames["live"], frames["restored"]
     assert live.shape == (30, 64, 64, 3) and live.dtype == np.uint8
     assert live.std() > 10 and not np.array_equal(live[0], live[29])  # a scene that moves, not a blank frame
@@ -93,12 +97,7 @@ def _views(out_path: str) -> None:
 
 
 def test_the_cpl_view_zooms_corner2_and_hiding_the_goal_changes_only_the_picture(render_backend, tmp_path):
-    env = {**os.environ, **backend.backend_environment(render_backend)}
-    out = tmp_path / "views.npz"
-    code = f"from tests.test_render import _views; _views({json.dumps(str(out))})"
-    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-2000:]
-    data = np.load(out)
+    data = _in_child("_views", render_backend, tmp_path / "views.npz")
     attrs = json.loads(str(data["attrs"]))
     # corner2 as the model has it; the preset moves and zooms it as CPL's image envs do
     assert attrs["corner2"]["fovy"] == 60.0 and attrs["corner2"]["pos"] == pytest.approx([1.3, -0.2, 1.1])
