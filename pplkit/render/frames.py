@@ -63,6 +63,24 @@ class RenderSettings:
         return attrs
 
 
+def model_camera(model: Any, camera: str, env_id: str = "this env") -> str:
+    """The camera of ``model`` that ``camera`` (a camera name, or a preset of :data:`CAMERA_PRESETS`) draws from.
+
+    Raises :class:`~pplkit.errors.PplkitError` naming the model's cameras and the presets when it has none such.
+    """
+    from pplkit.errors import PplkitError
+
+    preset = CAMERA_PRESETS.get(camera)
+    name = preset.camera if preset is not None else camera
+    cameras = [model.camera(i).name for i in range(model.ncam)]
+    if name not in cameras:
+        what = f"camera {camera!r}" + (f" (preset of {name!r})" if preset is not None else "")
+        raise PplkitError(f"{what} is not in the model of {env_id}",
+                          f"use one of {', '.join(cameras) or '(the model has no camera)'}, or a preset: "
+                          f"{', '.join(CAMERA_PRESETS)}")
+    return name
+
+
 class FrameRenderer:
     """Renders frames of one env (built from the recording's description) at ``settings``."""
 
@@ -73,13 +91,9 @@ class FrameRenderer:
         self.settings = settings
         base = env.unwrapped
         model = base.model
-        names = [model.camera(i).name for i in range(model.ncam)]
         preset = CAMERA_PRESETS.get(settings.camera)
         self._flip = preset is not None and preset.flip_rows
-        self._camera = preset.camera if preset is not None else settings.camera
-        if self._camera not in names:
-            raise ValueError(f"camera {self._camera!r} is not in this model (cameras: {', '.join(names) or 'none'}; "
-                             f"presets: {', '.join(CAMERA_PRESETS)})")
+        self._camera = model_camera(model, settings.camera, env.spec.id if env.spec else "this env")
         if preset is not None:  # the model is this renderer's env's own; only drawing reads these
             cam = model.camera(self._camera).id
             model.cam_fovy[cam] = preset.fovy

@@ -17,7 +17,7 @@ import numpy as np
 
 from pplkit.errors import PplkitError
 from pplkit.render.backend import choose_backend, use_backend
-from pplkit.render.frames import FrameRenderer, RenderSettings
+from pplkit.render.frames import FrameRenderer, RenderSettings, model_camera
 
 
 class LiveFrames:
@@ -47,18 +47,11 @@ class LiveFrames:
         if sim_state_spec(env) is None:
             raise PplkitError(f"{env.spec.id if env.spec else 'this env'} is not a MuJoCo env: it has nothing to render",
                               "render Meta-World or Gymnasium MuJoCo tasks; drop --render")
-        model = env.unwrapped.model
-        cameras = [model.camera(i).name for i in range(model.ncam)]
-        if self.settings.camera not in cameras:
-            raise PplkitError(f"camera {self.settings.camera!r} is not in the model of {env.spec.id if env.spec else 'this env'}",
-                              f"use one of {', '.join(cameras) or '(the model has no camera)'}")
+        model_camera(env.unwrapped.model, self.settings.camera, env.spec.id if env.spec else "this env")
 
     def renderer(self, env: gym.Env) -> Callable[[], np.ndarray]:
         """``env``'s current state as ``(size, size, 3) uint8``; a camera the model lacks raises :class:`PplkitError`."""
-        try:
-            renderer = FrameRenderer(env, self.settings)
-        except ValueError as exc:
-            raise PplkitError(str(exc), "pass --camera with one of the cameras it lists") from exc
+        renderer = FrameRenderer(env, self.settings)  # a camera the model lacks: PplkitError (model_camera)
         self._renderers.append(renderer)
         return renderer.render_current
 

@@ -40,7 +40,7 @@ from pplkit.record.journal import Journal
 from pplkit.render.backend import choose_backend
 from pplkit.render.config import RenderConfig
 from pplkit.render.coverage import Coverage, every_step, given_steps, labelled_steps
-from pplkit.render.frames import RenderSettings
+from pplkit.render.frames import RenderSettings, model_camera
 from pplkit.render.units import RenderJob, render_unit, worker_pool
 from pplkit.storage.atomic import check_output_path, refuse_output_onto_inputs
 from pplkit.storage.h5 import ArraySource
@@ -150,11 +150,7 @@ def _check_env(r: Any, settings: RenderSettings) -> None:
             raise PplkitError(f"the simulator states of these rollouts (sizes {recorded.sizes}) do not fit the model of "
                               f"{r.env.env_id} here ({None if current is None else current.sizes})",
                               f"render with the versions that recorded them (MuJoCo {recorded.mujoco_version})")
-        model = env.unwrapped.model
-        cameras = [model.camera(i).name for i in range(model.ncam)]
-        if settings.camera not in cameras:
-            raise PplkitError(f"camera {settings.camera!r} is not in the model of {r.env.env_id}",
-                              f"use one of {', '.join(cameras) or '(the model has no camera)'}")
+        model_camera(env.unwrapped.model, settings.camera, r.env.env_id)
     finally:
         env.close()
 
