@@ -17,7 +17,7 @@ from pplkit.cli import oracle as oracle_cmds
 from pplkit.cli import oracle_show as oracle_show_cmds
 from pplkit.cli import record as record_cmds
 from pplkit.cli import render as render_cmds
-from pplkit.cli.errors import PplkitGroup
+from pplkit.cli.errors import HELP_OPTION_NAMES, PplkitGroup
 
 app = typer.Typer(
     cls=PplkitGroup,
@@ -30,7 +30,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
-    context_settings={"help_option_names": ["-h", "--help"]},
+    context_settings={"help_option_names": HELP_OPTION_NAMES},
 )
 
 

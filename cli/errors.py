@@ -78,12 +78,29 @@ def _usage_message(exc: Any) -> str:
     return f"{message} — see `{where} --help`"
 
 
+HELP_OPTION_NAMES = ["-h", "--help"]
+
+
+def hide_flag_types(command: Any) -> None:
+    """Show no type for on/off flags in ``--help`` (Typer prints ``<bool>`` for them), in every subcommand."""
+    import click
+
+    # click makes the -h/--help option once per command, on first use: make it now to reach it
+    help_option = command.get_help_option(click.Context(command, help_option_names=HELP_OPTION_NAMES))
+    for param in [*getattr(command, "params", []), *([help_option] if help_option is not None else [])]:
+        if getattr(param, "is_flag", False) and param.metavar is None:
+            param.metavar = ""
+    for sub in getattr(command, "commands", {}).values():
+        hide_flag_types(sub)
+
+
 class PplkitGroup(TyperGroup):
     """Typer group whose ``main`` turns every user error into one ``error:`` line and exit 2."""
 
     def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
              standalone_mode: bool = True, **extra: Any) -> Any:
         set_debug("--debug" in (sys.argv[1:] if args is None else list(args)))
+        hide_flag_types(self)
         try:
             rv = super().main(args=args, prog_name=prog_name, complete_var=complete_var, standalone_mode=False, **extra)
         except PplkitError as exc:

@@ -75,7 +75,7 @@ CASES = [
     (["plot", "{rollouts}", "--out", "{out}/plots"], "is a rollouts file"),
     # export
     (["export", "hdf5", "{rollouts}", "{out}/d.h5"], "exporting needs labels"),
-    (["export", "hdf5", "{labels}", "{out}/d.h5", "--compression", "zstd"], "unknown compression 'zstd'"),
+    (["export", "hdf5", "{labels}", "{out}/d.h5", "--compression", "zstd"], "--compression must be one of none, gzip, lzf, got 'zstd'"),
     (["export", "hdf5", "{labels}", "{out}/no/such/d.h5"], "does not exist"),
     (["export", "hdf5", "{labels}", "{out}/d.h5", "--rollouts", "{out}/missing.h5"], "does not exist"),
     (["export", "hdf5", "{labels}", "{out}/d.h5", "--rollouts", "{other_rollouts}"], "content checksum"),
@@ -83,7 +83,7 @@ CASES = [
     (["export", "minari", "{labels}", "../escape-v0", "--root", "{out}/m"], "unsafe Minari dataset id"),
     (["export", "minari", "{labels}", "/abs/path-v0", "--root", "{out}/m"], "unsafe Minari dataset id"),
     (["export", "minari", "{labels}", "no-version", "--root", "{out}/m"], "malformed Minari dataset id"),
-    (["export", "cpl", "{labels}", "{out}/c.npz", "--layout", "rows"], "unknown CPL layout 'rows'"),
+    (["export", "cpl", "{labels}", "{out}/c.npz", "--layout", "rows"], "--layout must be one of pairs, segments, got 'rows'"),
     (["export", "cpl", "{truncated}", "{out}/c.npz"], "truncated"),
     (["export", "pt", "{labels}", "{out}/p.pkl"], "'.pkl'"),
     (["export", "parquet", "{labels}", "{out}/x"], "No such command 'parquet'"),

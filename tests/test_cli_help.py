@@ -54,3 +54,4 @@ def test_every_command_help_has_an_example(path):
     result = runner.invoke(app, path.split() + ["--help"], env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
     assert "Example: pplkit" in result.output, f"pplkit {path} --help has no example"
+    assert "<bool>" not in result.output, f"pplkit {path} --help shows a type for an on/off flag"

@@ -49,13 +49,14 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from pplkit.errors import PplkitError
+from pplkit.export.config import CPL_LAYOUTS
 from pplkit.export.frames import export_frames, frames_origin, require_cover
 from pplkit.export.source import ExportResult, ExportSource, load_source
 from pplkit.storage.atomic import atomic_output, claim_output, refuse_output_onto_inputs
 from pplkit.storage.images import Frames
 from pplkit.storage.views import gather
 
-LAYOUTS = ("pairs", "segments")
+LAYOUTS = CPL_LAYOUTS  # declared once, with the export options
 # Segments per block of the image obs written to the npz (64 steps of 64 x 64 frames: 50 MB).
 IMAGE_BLOCK_SEGMENTS = 64
 
