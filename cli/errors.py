@@ -9,6 +9,7 @@ exit with code 2. Anything else is a bug: one ``error: internal error`` line, ex
 from __future__ import annotations
 
 import sys
+import types
 from typing import Any
 
 import typer
@@ -83,10 +84,9 @@ HELP_OPTION_NAMES = ["-h", "--help"]
 
 def hide_flag_types(command: Any) -> None:
     """Show no type for on/off flags in ``--help`` (Typer prints ``<bool>`` for them), in every subcommand."""
-    import click
-
-    # click makes the -h/--help option once per command, on first use: make it now to reach it
-    help_option = command.get_help_option(click.Context(command, help_option_names=HELP_OPTION_NAMES))
+    # click (Typer's own copy) makes the -h/--help option once per command, on first use, from the
+    # context's help_option_names alone: make it now to reach it
+    help_option = command.get_help_option(types.SimpleNamespace(help_option_names=HELP_OPTION_NAMES))
     for param in [*getattr(command, "params", []), *([help_option] if help_option is not None else [])]:
         if getattr(param, "is_flag", False) and param.metavar is None:
             param.metavar = ""
