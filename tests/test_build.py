@@ -199,7 +199,7 @@ def test_a_recipe_without_an_oracle_says_what_it_would_train_and_waits_for_train
 
 # Shipped zoos whose oracle missed the 0.95 bar (its best confirmed success), their milestones on
 # target: their recipes build from a clone, and datasets/README.md and the CARD say so.
-ORACLE_BELOW_BAR = {"sweep-into-v3": 0.79, "bin-picking-v3": 0.73}
+ORACLE_BELOW_BAR = {"bin-picking-v3": 0.84}
 
 
 def test_shipped_zoos_are_on_target_and_their_recipes_use_them():
