@@ -256,6 +256,7 @@ def _distributed_rank(rank, world, init_file, path, out):
         dist.destroy_process_group()
 
 
+@pytest.mark.slow  # child processes
 def test_distributed_sampler_gives_each_rank_disjoint_pairs(exported, tmp_path):
     import torch.multiprocessing as mp
 

@@ -53,6 +53,7 @@ def _in_child(function: str, render_backend: str, out) -> np.lib.npyio.NpzFile:
     return np.load(out)
 
 
+@pytest.mark.slow  # child processes
 def test_a_restored_state_renders_the_frame_rendered_live(render_backend, tmp_path):
     frames = _in_child("_live_and_restored", render_backend, tmp_path / "frames.npz")
     live, restored = frames["live"], frames["restored"]
@@ -96,6 +97,7 @@ def _views(out_path: str) -> None:
     np.savez(out_path, **frames, attrs=json.dumps(attrs))
 
 
+@pytest.mark.slow  # child processes
 def test_the_cpl_view_zooms_corner2_and_hiding_the_goal_changes_only_the_picture(render_backend, tmp_path):
     data = _in_child("_views", render_backend, tmp_path / "views.npz")
     attrs = json.loads(str(data["attrs"]))

@@ -265,6 +265,7 @@ def _peak_bytes(rollouts: Path, out: Path) -> int:
     return int(proc.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # records and labels files of hundreds of episodes
 def test_labelling_a_4x_larger_file_does_not_take_4x_the_memory(tmp_path):
     """Peak traced memory of `pplkit label` grows far less than the file (the old path read it all)."""
     wide = __import__("gymnasium").spaces.Box(-1, 1, (64,), np.float32)  # rows of 300 bytes: steps dominate
@@ -305,6 +306,7 @@ def test_recording_to_a_file_streams_the_journal_and_equals_recording_in_memory(
     np.testing.assert_allclose([s.mean_log_prob for s in on_disk.stats], [s.mean_log_prob for s in in_memory.stats], rtol=1e-12)
 
 
+@pytest.mark.slow  # records and labels files of hundreds of episodes
 def test_recording_4x_the_episodes_to_a_file_does_not_take_4x_the_memory(tmp_path, monkeypatch):
     import tracemalloc
 
