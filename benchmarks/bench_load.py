@@ -59,6 +59,13 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def pair_rows(rng: np.random.Generator, step_index: np.ndarray, pair_a: np.ndarray, pair_b: np.ndarray,
+              batch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reference reader's indices: ``batch`` random pairs and the (batch, L) step rows of their a and b segments."""
+    p = rng.integers(0, len(pair_a), size=batch)
+    return p, step_index[pair_a[p]][:, None] + np.arange(L), step_index[pair_b[p]][:, None] + np.arange(L)
+
+
 def timeit(fn: Callable[[], object], reps: int) -> float:
     """Median seconds of ``fn`` over ``reps`` runs after one warm-up."""
     fn()
@@ -121,9 +128,7 @@ def main() -> int:
         obs, act, rew = r.observations, r.actions, r.rewards
 
         def numpy_batch() -> object:
-            p = rng.integers(0, len(pair_a), size=B)
-            ra = step_index[pair_a[p]][:, None] + np.arange(L)
-            rb = step_index[pair_b[p]][:, None] + np.arange(L)
+            p, ra, rb = pair_rows(rng, step_index, pair_a, pair_b, B)
             return obs[ra], obs[rb], act[ra], act[rb], rew[ra], rew[rb], lb.label[p]
 
         gc.collect()
@@ -318,9 +323,7 @@ def images_bench(args: argparse.Namespace) -> int:
         step_index, pair_a, pair_b = lb.segment_step_index, lb.pair_a, lb.pair_b
 
         def numpy_batch() -> object:
-            p = rng.integers(0, len(pair_a), size=B_IMAGES)
-            ra = step_index[pair_a[p]][:, None] + np.arange(L)
-            rb = step_index[pair_b[p]][:, None] + np.arange(L)
+            _, ra, rb = pair_rows(rng, step_index, pair_a, pair_b, B_IMAGES)
             return in_ram[ra], in_ram[rb]
 
         gc.collect()

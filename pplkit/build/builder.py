@@ -315,8 +315,6 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
         segments = im.steps == "segments"
 
         def render_images(resumable: bool) -> None:
-            import os
-
             from pplkit.record.journal import journal_dir
             from pplkit.render.rollouts import render_rollouts
 
@@ -329,7 +327,7 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
             say(f"images: {settings.size}×{settings.size} from {settings.camera}, "
                 f"{'the labelled segments' if segments else 'every step'} → {images_path}{' (resuming)' if resume else ''}")
             render_rollouts(rollouts_path, images_path, settings, labels_path=labels_path if segments else None,
-                            processes=im.processes if "processes" in recipe.images else min(im.processes, os.cpu_count() or 1),
+                            processes=im.processes,
                             resume=resume,
                             executor=executor if executor is not None and not executor.in_process else None,
                             progress=progress("images") if progress else None,

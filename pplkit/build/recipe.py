@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import os
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +51,7 @@ from pplkit.options import options_from_mapping
 
 SECTIONS = ("recipe", "oracle", "record", "label", "images", "export")
 RECIPE_KEYS = ("name", "description", "env", "seed")
-DEFAULT_RENDER_PROCESSES = 2  # a build renders with 2 processes unless [images] says otherwise
+DEFAULT_RENDER_PROCESSES = 2  # a build renders with 2 processes (at most the cores) unless [images] says otherwise
 
 
 @dataclasses.dataclass
@@ -108,7 +109,7 @@ class Recipe:
             return None
         from pplkit.render.config import RenderConfig
 
-        options = {"processes": DEFAULT_RENDER_PROCESSES, **self.images}
+        options = {"processes": min(DEFAULT_RENDER_PROCESSES, os.cpu_count() or 1), **self.images}
         return RenderConfig(**options_from_mapping(RenderConfig, options, f"[images] of {self.path}"))
 
     def export_config(self) -> Any:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from pplkit.errors import PplkitError
 from pplkit.options import check_options, option
 from pplkit.render.backend import BACKENDS
 from pplkit.render.frames import CAMERA_PRESETS, RenderSettings
@@ -59,8 +60,6 @@ class RenderConfig:
 
     def settings(self) -> RenderSettings:
         """The renderer's settings (``backend`` "" = chosen when rendering starts)."""
-        from pplkit.errors import PplkitError
-
         if not self.camera:
             raise PplkitError("the camera name is empty", "pass e.g. --camera corner")
         return RenderSettings(size=self.size, camera=self.camera, fast=self.quality == "fast",
