@@ -8,6 +8,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from pplkit.errors import PplkitError
+
 
 @dataclass(frozen=True)
 class CameraPreset:
@@ -68,8 +70,6 @@ def model_camera(model: Any, camera: str, env_id: str = "this env") -> str:
 
     Raises :class:`~pplkit.errors.PplkitError` naming the model's cameras and the presets when it has none such.
     """
-    from pplkit.errors import PplkitError
-
     preset = CAMERA_PRESETS.get(camera)
     name = preset.camera if preset is not None else camera
     cameras = [model.camera(i).name for i in range(model.ncam)]
