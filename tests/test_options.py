@@ -75,7 +75,7 @@ def test_oracle_train_has_one_flag_per_declared_option():
 
     train = typer.main.get_command(app).commands["oracle"].commands["train"]
     off = {o for p in train.params for o in getattr(p, "secondary_opts", [])}
-    assert off == {"--no-save-buffer", "--stochastic-eval", "--loop-adam", "--no-early-stop"}
+    assert off == {"--no-save-buffer", "--stochastic-eval", "--loop-adam", "--no-early-stop", "--no-expert-labels"}
 
 
 def test_command_line_and_recipe_refuse_a_value_the_same_way(tmp_path):

@@ -238,3 +238,84 @@ def test_unknown_cloning_loss_is_refused():
 
     with pytest.raises(PplkitError, match="demo-bc-loss must be one of mse, nll, mse\\+nll"):
         validate_config(TrainConfig(env="Pendulum-v1", steps=10, demos="x.h5", demo_bc=0.4, demo_bc_loss="l1"))
+
+
+def _halving_expert(obs: np.ndarray) -> np.ndarray:
+    """A stand-in expert whose label is easy to check: half the first observation entry."""
+    return np.array([0.5 * float(obs[0])], dtype=np.float32)
+
+
+def test_expert_labels_every_online_step_and_relabels_a_restored_buffer():
+    model = pendulum_model(buffer_size=10)
+    buffer = install_demos(model, sentinel_demos(5), 0.5)
+    for i in range(3):  # stored before the expert came: a resumed run's rows
+        buffer.add(np.full((1, 3), float(i)), np.zeros((1, 3)), np.zeros((1, 1)), np.zeros(1), np.array([False]), [{}])
+    buffer.set_expert(_halving_expert)
+    for i in range(3, 14):  # and after it: the 10-slot ring wraps, the labels with it
+        buffer.add(np.full((1, 3), float(i)), np.zeros((1, 3)), np.zeros((1, 1)), np.zeros(1), np.array([False]), [{}])
+    assert buffer.expert_actions is not None
+    np.testing.assert_array_equal(buffer.expert_actions[:, 0, 0], 0.5 * buffer.observations[:, 0, 0])
+    assert sorted(buffer.observations[:, 0, 0].tolist()) == [float(i) for i in range(4, 14)]
+    np.random.seed(0)
+    obs, act = buffer.sample_expert_labels(200)
+    assert obs.shape == (200, 3) and act.shape == (200, 1) and obs.dtype == torch.float32
+    torch.testing.assert_close(act[:, 0], 0.5 * obs[:, 0])
+    assert set(obs[:, 0].tolist()) == {float(i) for i in range(4, 14)}  # only what the ring holds
+
+
+def test_expert_labels_reach_the_cloning_step(monkeypatch):
+    """With an expert the cloning step's batch is the demo rows plus as many labelled online rows."""
+    from pplkit.oracle.replay import DemoSAC
+
+    model = _demo_sac(0.4, _constant_demos(0.5, rows=64))
+    model.replay_buffer.set_expert(_halving_expert)
+    seen: list[tuple[int, float]] = []
+    original = DemoSAC._bc_loss
+
+    def spy(self, obs, act):
+        seen.append((len(obs), float((act[len(act) // 2:, 0] - 0.5 * obs[len(obs) // 2:, 0]).abs().max())))
+        return original(self, obs, act)
+
+    monkeypatch.setattr(DemoSAC, "_bc_loss", spy)
+    torch.set_num_threads(1)
+    model.learn(40)
+    assert seen and all(n == 32 for n, _ in seen)  # 16 demo rows (share 0.5 of 32) + 16 online rows
+    assert all(err < 1e-6 for _, err in seen)  # the second half carries the expert's labels
+
+
+def test_expert_labels_with_the_scripted_expert_train_and_are_recorded(tmp_path):
+    config = TrainConfig(env="drawer-open-v3", steps=300, seed=0, eval_every=300, eval_episodes=1, confirm_episodes=1,
+                         checkpoint_every=300, learning_starts=100, demos="scripted:1", demo_bc=0.4,
+                         expert_labels=True, net=(32, 32))
+    from pplkit.oracle.card import card_text
+
+    train_oracle(config, tmp_path / "run")
+    run = read_run(tmp_path / "run")
+    assert run["config"]["expert_labels"] is True
+    assert "every online step also labelled with the scripted expert's action" in card_text(tmp_path / "run")
+
+
+@pytest.mark.parametrize("kwargs", [dict(demos="scripted:2"), dict(demo_bc=0.4, demos="x.h5"), dict()])
+def test_expert_labels_need_a_scripted_expert_and_a_cloning_weight(kwargs):
+    with pytest.raises(PplkitError, match="expert-labels needs a scripted expert and a cloning weight"):
+        validate_config(TrainConfig(env="drawer-open-v3", steps=10, expert_labels=True, **kwargs))
+
+
+def test_a_resumed_run_labels_its_restored_buffer_again(tmp_path, monkeypatch):
+    """The labels are not saved with the buffer: a resume labels every restored online row again."""
+    cfg = dict(env="drawer-open-v3", seed=0, eval_every=200, eval_episodes=1, confirm_episodes=1, checkpoint_every=200,
+               learning_starts=50, demos="scripted:1", demo_bc=0.4, expert_labels=True, net=(16, 16), milestones=(1.0,),
+               early_stop=False)
+    train_oracle(TrainConfig(steps=200, **cfg), tmp_path / "run")
+    labelled: list[tuple[int, bool]] = []
+    original = DemoReplayBuffer.set_expert
+
+    def spy(self, expert):
+        original(self, expert)
+        n = self.size()
+        want = np.stack([expert(self.observations[i, 0]) for i in range(n)])
+        labelled.append((n, bool(np.array_equal(self.expert_actions[:n, 0], want))))
+
+    monkeypatch.setattr(DemoReplayBuffer, "set_expert", spy)
+    train_oracle(None, tmp_path / "run", resume=True, steps=300)
+    assert labelled == [(200, True)]  # the 200 restored steps, each with the scripted expert's action

@@ -108,6 +108,8 @@ def card_text(folder: Path) -> str:
                 if cfg.get("demo_bc")
                 else ""
             )
+            + ("; every online step also labelled with the scripted expert's action and cloned there (DAgger-style)"
+               if cfg.get("expert_labels") else "")
             + "."
         )
     ev = m.get("evaluation", {})

@@ -158,7 +158,7 @@ def collect_scripted_demos(desc: EnvDescription, episodes: int, noise: tuple[flo
     demos = Demos(
         observations=np.asarray(obs_l, dtype=np.float32),
         next_observations=np.asarray(next_l, dtype=np.float32),
-        actions=_to_unit(np.asarray(act_l, dtype=np.float64), low, high),
+        actions=to_unit_actions(np.asarray(act_l, dtype=np.float64), low, high),
         rewards=np.asarray(rew_l, dtype=np.float32),
         dones=np.asarray(done_l, dtype=np.float32),
         episode_success=np.asarray(succ, dtype=bool),
@@ -191,7 +191,7 @@ def demos_from_rollouts(path: Path | str, desc: EnvDescription) -> Demos:
     demos = Demos(
         observations=obs,
         next_observations=nxt,
-        actions=_to_unit(np.asarray(r.actions, dtype=np.float64), space.low, space.high),
+        actions=to_unit_actions(np.asarray(r.actions, dtype=np.float64), space.low, space.high),
         rewards=np.asarray(r.rewards, dtype=np.float32),
         dones=np.asarray(r.terminations, dtype=np.float32),
         episode_success=np.asarray(r.episode_success, dtype=bool),
@@ -202,6 +202,6 @@ def demos_from_rollouts(path: Path | str, desc: EnvDescription) -> Demos:
     return demos
 
 
-def _to_unit(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+def to_unit_actions(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """Env-unit actions → SB3's [−1, 1] units (what ``policy.scale_action`` does), float32."""
     return (2.0 * (actions - low) / (high - low) - 1.0).astype(np.float32)

@@ -12,6 +12,7 @@ equals an uninterrupted one.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -30,10 +31,45 @@ _FIELDS = ("observations", "actions", "next_observations", "dones", "rewards")
 
 
 class DemoReplayBuffer(ReplayBuffer):
-    """SB3 ``ReplayBuffer`` plus a fixed set of demonstration transitions (see the module doc)."""
+    """SB3 ``ReplayBuffer`` plus a fixed set of demonstration transitions (see the module doc).
+
+    With an expert (:meth:`set_expert`) every stored online step also keeps the expert's action
+    at its observation, ``expert_actions`` (buffer_size, n_envs, act_dim) float32 in [−1, 1]
+    units, for DAgger-style cloning (:meth:`sample_expert_labels`).
+    """
 
     demos: dict[str, torch.Tensor] | None = None
     demo_share: float = 0.0
+    expert: Callable[[np.ndarray], np.ndarray] | None = None
+    expert_actions: np.ndarray | None = None
+
+    def set_expert(self, expert: Callable[[np.ndarray], np.ndarray]) -> None:
+        """Label every online step with ``expert(obs)`` (obs (obs_dim,) → action (act_dim,) in [−1, 1]).
+
+        The rows already stored (a resumed run's) are labelled now; later ones as they are added.
+        """
+        self.expert = expert
+        self.expert_actions = np.zeros((self.buffer_size, self.n_envs, self.action_dim), dtype=np.float32)
+        for i in range(self.size()):
+            for e in range(self.n_envs):
+                self.expert_actions[i, e] = expert(self.observations[i, e])
+
+    def add(self, obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray, reward: np.ndarray, done: np.ndarray,
+            infos: list[dict[str, Any]]) -> None:
+        """SB3's ``add``, and the expert's label of each env's observation at the same row."""
+        if self.expert is not None and self.expert_actions is not None:
+            rows = np.asarray(obs).reshape(self.n_envs, -1)
+            for e in range(self.n_envs):
+                self.expert_actions[self.pos, e] = self.expert(rows[e])
+        super().add(obs, next_obs, action, reward, done, infos)
+
+    def sample_expert_labels(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``n`` online (observation, expert action) rows drawn uniformly (numpy's global RNG)."""
+        assert self.expert_actions is not None and self.size() > 0
+        upper = self.buffer_size if self.full else self.pos
+        idx = np.random.randint(0, upper, size=n)
+        env = np.random.randint(0, self.n_envs, size=n)
+        return self.to_torch(self.observations[idx, env].astype(np.float32)), self.to_torch(self.expert_actions[idx, env])
 
     def set_demos(self, demos: Demos, share: float) -> None:
         """Keep ``demos`` for the whole run and draw ``share`` of every batch from them."""
@@ -95,6 +131,27 @@ def install_demos(model: Any, demos: Demos, share: float) -> DemoReplayBuffer:
     return buffer
 
 
+def install_expert(model: Any, expert_policy: Any) -> DemoReplayBuffer:
+    """Give ``model``'s demo buffer the scripted ``expert_policy`` (Meta-World ``get_action``) as labeller.
+
+    Its actions are clipped to the env's box and mapped to [−1, 1] units, like the demos'.
+    """
+    from pplkit.oracle.demos import scripted_action, to_unit_actions
+
+    buffer = model.replay_buffer
+    if not isinstance(buffer, DemoReplayBuffer):
+        raise PplkitError("expert labels need the demonstrations' replay buffer", "pass --demos scripted:N")
+    space = model.action_space
+    low, high = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+
+    def expert(obs: np.ndarray) -> np.ndarray:
+        action = np.clip(scripted_action(expert_policy, np.asarray(obs, dtype=np.float64)), low, high)
+        return to_unit_actions(action, low, high)
+
+    buffer.set_expert(expert)
+    return buffer
+
+
 class DemoSAC(SAC):
     """SB3 SAC with an optional behaviour-cloning step on the demonstrations after each gradient step.
 
@@ -113,6 +170,11 @@ class DemoSAC(SAC):
       records — not only tanh μ.
     - ``"mse+nll"``: their sum: the squared error anchors the mean with a pull that does not
       fade while σ is still large (the NLL's pull on μ scales with 1/σ²), the NLL sets σ.
+
+    With an expert on the buffer (``--expert-labels``, :func:`install_expert`) the cloning
+    step also draws as many online rows, each with the expert's action at its observation
+    (DAgger's relabelling): the demos show only the expert's own states, these show what it
+    would do where the policy went.
 
     With ``w = 0`` (default) it is SB3's SAC, step for step.
     """
@@ -138,8 +200,12 @@ class DemoSAC(SAC):
         if self.demo_bc <= 0 or not isinstance(buffer, DemoReplayBuffer) or buffer.n_demos() == 0:
             return
         rows = max(1, buffer.demo_rows(batch_size))
+        labelled = buffer.expert_actions is not None and buffer.size() > 0
         for _ in range(gradient_steps):
             obs, act = buffer.sample_demos(rows)
+            if labelled:  # DAgger: as many online rows, with the expert's action where the policy went
+                obs_on, act_on = buffer.sample_expert_labels(rows)
+                obs, act = torch.cat([obs, obs_on]), torch.cat([act, act_on])
             with torch.no_grad():
                 scale = torch.cat(self.critic(obs, act), dim=1).abs().mean()
             loss = self.demo_bc * scale * self._bc_loss(obs, act).mean()

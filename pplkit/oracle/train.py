@@ -114,6 +114,11 @@ class TrainConfig:
         demo_bc_loss: ``"mse"`` (squared error of tanh μ, TD3+BC's) or ``"nll"`` (negative
             log-likelihood of the demo actions under the squashed Gaussian, which also
             shrinks σ where the demos are precise: the sampled policy is what is recorded).
+        expert_labels: label every online transition with the scripted expert's action at its
+            observation (computed once, when the step is stored) and let the cloning step draw
+            as many rows from the online data as from the demos: DAgger's relabelling (Ross et
+            al., 2011). The demos show the expert's states only; these labels show what it
+            would do where the policy itself went, e.g. after a failed grasp.
         oracle_bar: confirmed success rate the oracle must reach (envs with success).
         milestone_tolerance: a milestone is on target when its confirmed rate is within
             this of the target (envs with success).
@@ -172,6 +177,9 @@ class TrainConfig:
         "mse", help="Cloning loss: mse (tanh mu, TD3+BC), nll (log-likelihood: also shrinks sigma where demos are "
                     "precise) or mse+nll [mse].", choices=DEMO_BC_LOSSES,
         hint="mse clones tanh μ; nll the whole squashed Gaussian")
+    expert_labels: bool = option(
+        False, help="Label every online step with the scripted expert's action too and clone it there (DAgger-style; "
+                    "needs --demos scripted:N and --demo-bc).")
     oracle_bar: float = option(0.95, help="Confirmed success the oracle must reach [0.95].", low=0, low_open=True, high=1,
                                hint="the default is 0.95")
     milestone_tolerance: float = option(0.1, help="A milestone is on target within ± this [0.1].", low=0, high=1,
@@ -264,6 +272,10 @@ def validate_config(config: TrainConfig) -> tuple[EnvDescription, tuple[float, .
     desc = config.description()
     if config.demo_bc > 0 and config.demos is None:
         raise PplkitError("demo-bc needs demonstrations", "pass --demos scripted:N (or a rollouts file)")
+    if config.expert_labels and (config.demo_bc <= 0 or config.demos is None
+                                 or parse_demos(config.demos).kind != "scripted"):
+        raise PplkitError("expert-labels needs a scripted expert and a cloning weight",
+                          "pass --demos scripted:N --demo-bc 0.4 with --expert-labels")
     if config.demos is not None:
         source = parse_demos(config.demos)
         if source.kind == "scripted":
@@ -795,6 +807,10 @@ def _train_locked(config: TrainConfig, out: Path, desc: EnvDescription, mileston
     run.checkpoints = [cp for cp in run.checkpoints if cp.step <= start_step]
     if config.demos is not None and getattr(model.replay_buffer, "n_demos", lambda: 0)() == 0:
         run_state["demos"] = _install_demos(model, config, desc, reporter)
+    if config.expert_labels:  # after a resume too: the stored online rows are labelled again
+        from pplkit.oracle.replay import install_expert
+
+        install_expert(model, scripted_policy(desc.env_id))
     run.write_run()
     run.write_zoo(start_step)
 
