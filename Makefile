@@ -80,8 +80,9 @@ BENCH_SCALE_ARGS ?=
 bench-scale: install-test
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.bench_scale $(BENCH_SCALE_ARGS)
 
-# Time to a confirmed 95% oracle on the six Meta-World tasks, with and without demos (about an
-# hour on 2 cores; make bench runs its --quick version). BENCH_ORACLE_ARGS=--tasks drawer-open-v3
+# Time to a confirmed 95% oracle: bare steps/s of all six Meta-World tasks, live trainings with demos,
+# with expert labels and without (make bench: drawer-open-v3, about half an hour on 2 cores).
+# BENCH_ORACLE_ARGS="--live all" trains all six (a few hours).
 BENCH_ORACLE_ARGS ?=
 bench-oracle: install-test
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.bench_oracle_time $(BENCH_ORACLE_ARGS)

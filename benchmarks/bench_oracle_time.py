@@ -1,25 +1,27 @@
-"""Time to an oracle: wall time until a checkpoint's confirmed success reaches the bar, with and without demos.
+"""Time to an oracle: wall time until a checkpoint's confirmed success reaches the bar, per task.
 
-Per task, in one run, one torch thread each:
+In one run, one torch thread each:
 
-* **bare SB3** ``SAC.learn`` steps/s over ``--bare-steps`` steps (same 256×256 net): the pace of
-  this machine now, the reference the other rows are read against; and the same with torch's
-  fused Adam (``--fused-adam``: a profile of a training step here put 18 % of it in the
+* **bare SB3** ``SAC.learn`` steps/s on each live task over ``--bare-steps`` steps (same 256×256
+  net): the pace of this machine now, the reference the other rows are read against; and the
+  same with torch's fused Adam (a profile of a training step here put 18 % of it in the
   optimizer's per-tensor loop);
-* **with demos** ``train_oracle`` with the shipped recipes' settings (20 scripted episodes,
-  half of each batch, behaviour-cloning weight 0.4, evaluation every 1,000 steps) and an early
-  stop at the first confirmation over the bar (no minimum step count): wall seconds and steps
-  until a checkpoint's 100-episode confirmation reaches 0.95;
-* **without demos** the same ``train_oracle`` as stock SAC, for as many steps as the run with
-  demos needed (its budget if it never reached the bar): the same steps, with and without.
+* **live trainings** on the ``--live`` tasks (default drawer-open-v3; ``--live all`` for the
+  six), each stopped at the first 100-episode confirmation ≥ 0.95 or at ``--budget`` steps:
+  - ``demos``: the shipped zoos' recipe (20 scripted episodes, half of each batch, cloning
+    weight 0.4 with the ``mse+nll`` loss, fused Adam, screens of 20 episodes every 1,000 steps);
+  - ``expert``: the same plus ``--expert-labels`` (DAgger-style labels on online states);
+  - ``scratch``: stock SAC for as many steps as the first of the runs before it that reached
+    the bar needed (the budget if none did): the same steps, with and without demos;
+* the **shipped zoos**: when each one's own training first confirmed the bar, read from its
+  ``evals.jsonl`` (that run's wall clock, often on a machine shared with another training).
 
-It also prints, for each zoo shipped in ``datasets/oracles/``, when its own training first
-confirmed the bar (read from its ``evals.jsonl``: that run's wall clock, on a machine shared
-with other jobs), and the bar of the issue: ≥ 0.95 within 30 minutes of wall time.
+The bar of the issue is ≥ 0.95 within 30 minutes of wall time on the 2-core machine.
 
-Run: ``python -m benchmarks.bench_oracle_time [--tasks drawer-open-v3,door-open-v3] [--budget 20000] [--quick]``
-(``make bench-oracle`` runs all six tasks; ``--quick``, as ``make bench`` passes it, runs one task
-with a small budget).
+Run: ``python -m benchmarks.bench_oracle_time [--live drawer-open-v3|all] [--variants demos,expert,scratch]
+[--budget 40000] [--quick]`` (``make bench`` runs the default, about half an hour; ``make bench-oracle``
+passes ``BENCH_ORACLE_ARGS``, e.g. ``--live all`` for every task, a few hours; ``--quick`` uses a
+6,000-step budget, too few to reach the bar, and 300 bare steps).
 """
 
 from __future__ import annotations
@@ -29,13 +31,16 @@ import json
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
 TASKS = ("bin-picking-v3", "button-press-v3", "door-open-v3", "drawer-open-v3", "plate-slide-v3", "sweep-into-v3")
+VARIANTS = ("demos", "expert", "scratch")
 BAR = 0.95
 BAR_SECONDS = 30 * 60
 ORACLES = Path(__file__).resolve().parents[1] / "datasets" / "oracles"
+RECIPE: dict[str, Any] = dict(demos="scripted:20", demo_bc=0.4, demo_bc_loss="mse+nll", fused_adam=True)
 
 
 def bare_steps_per_second(task: str, steps: int, fused: bool = False) -> float:
@@ -67,10 +72,11 @@ def first_confirmation(folder: Path, bar: float = BAR) -> tuple[int, float] | No
     return None
 
 
-def time_to_oracle(task: str, budget: int, demos: bool) -> dict:
+def time_to_oracle(task: str, budget: int, variant: str) -> dict[str, Any]:
+    """Train ``variant`` on ``task`` until the bar is confirmed or ``budget`` steps; what it took."""
     from pplkit.oracle.train import TrainConfig, train_oracle
 
-    extra = dict(demos="scripted:20", demo_bc=0.4) if demos else {}
+    extra = {"demos": dict(RECIPE), "expert": dict(RECIPE, expert_labels=True), "scratch": {}}[variant]
     config = TrainConfig(env=task, steps=budget, seed=0, eval_every=1000, dense_every=0, eval_episodes=20,
                          confirm_episodes=100, checkpoint_every=budget, milestones=(1.0,), **extra)
     with tempfile.TemporaryDirectory() as tmp:
@@ -82,38 +88,55 @@ def time_to_oracle(task: str, budget: int, demos: bool) -> dict:
             "best": zoo.oracle.success_rate, "steps_run": zoo.meta["train_steps_done"], "wall": wall}
 
 
+def cells(r: dict[str, Any] | None) -> str:
+    if r is None:
+        return "not run | — | —"
+    if r["reached"]:
+        return f"**yes** | {r['step']:,} | {r['seconds']:.0f}"
+    return f"no (best {r['best']:.2f} in {r['steps_run']:,} steps) | — | {r['wall']:.0f}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--tasks", default=",".join(TASKS))
-    parser.add_argument("--budget", type=int, default=20_000, help="step budget of each training")
+    parser.add_argument("--live", default="drawer-open-v3", help="tasks trained live, comma-separated, or 'all'")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="of demos, expert, scratch")
+    parser.add_argument("--budget", type=int, default=40_000, help="step budget of each live training")
     parser.add_argument("--bare-steps", type=int, default=1000)
-    parser.add_argument("--no-scratch", action="store_true", help="skip the runs without demos")
-    parser.add_argument("--quick", action="store_true", help="one task (drawer-open-v3), budget 6,000")
+    parser.add_argument("--quick", action="store_true", help="budget 6,000 steps, 300 bare steps")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    tasks = ["drawer-open-v3"] if args.quick else [t.strip() for t in args.tasks.split(",") if t.strip()]
-    budget = 6000 if args.quick else args.budget
-    print(f"time to a confirmed {BAR:.2f} oracle (100 episodes), step budget {budget:,}, 1 torch thread; "
-          "without demos: as many steps as the run with demos needed")
+    live = list(TASKS) if args.live == "all" else [t.strip() for t in args.live.split(",") if t.strip()]
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [t for t in live if t not in TASKS] + [v for v in variants if v not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown task or variant: {', '.join(unknown)}")
+    budget, bare_steps = (6000, 300) if args.quick else (args.budget, args.bare_steps)
+
+    print(f"bare SB3 SAC (256×256, 1 torch thread), {bare_steps:,} steps after 200 of warm-up")
     print()
-    print("| task | bare SB3 steps/s | fused Adam steps/s | with demos: reached | steps | wall s "
-          "| without demos: reached | steps | wall s |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for task in tasks:
-        bare = bare_steps_per_second(task, args.bare_steps)
-        fused = bare_steps_per_second(task, args.bare_steps, fused=True)
-        d = time_to_oracle(task, budget, demos=True)
-        same_steps = d["step"] if d["reached"] else budget
-        s = None if args.no_scratch else time_to_oracle(task, same_steps, demos=False)
+    print("| task | SB3 loop Adam steps/s | fused Adam steps/s |")
+    print("|---|---|---|")
+    for task in live:
+        bare = bare_steps_per_second(task, bare_steps)
+        fused = bare_steps_per_second(task, bare_steps, fused=True)
+        print(f"| {task} | {bare:.1f} | {fused:.1f} ({fused / bare:.2f}×) |", flush=True)
 
-        def cells(r: dict | None) -> str:
-            if r is None:
-                return "not run | — | —"
-            if r["reached"]:
-                return f"yes | {r['step']:,} | {r['seconds']:.0f}"
-            return f"no (best {r['best']:.2f} in {r['steps_run']:,} steps) | — | {r['wall']:.0f}"
+    print()
+    print(f"live: time to a confirmed {BAR:.2f} oracle (100 episodes), budget {budget:,} steps, seed 0; "
+          "scratch: as many steps as the first run that reached the bar needed")
+    print()
+    print("| task | variant | reached | at step | wall s | within 30 min |")
+    print("|---|---|---|---|---|---|")
+    for task in live:
+        needed = budget
+        for variant in variants:
+            steps = needed if variant == "scratch" else budget
+            r = time_to_oracle(task, steps, variant)
+            if variant != "scratch" and r["reached"] and needed == budget:
+                needed = r["step"]
+            within = "yes" if r["reached"] and r["seconds"] <= BAR_SECONDS else "no"
+            print(f"| {task} | {variant} | {cells(r)} | {within} |", flush=True)
 
-        print(f"| {task} | {bare:.1f} | {fused:.1f} ({fused / bare:.2f}×) | {cells(d)} | {cells(s)} |", flush=True)
     print()
     print(f"Shipped zoos (datasets/oracles/*): the training's own first confirmation ≥ {BAR:.2f}, bar {BAR_SECONDS // 60} min wall")
     print()
@@ -122,7 +145,7 @@ def main() -> None:
     for folder in sorted(p for p in ORACLES.iterdir() if (p / "zoo.json").is_file()):
         hit = first_confirmation(folder)
         if hit is None:
-            print(f"| {folder.name} | never (trained before demos) | — | — |")
+            print(f"| {folder.name} | never | — | no |")
         else:
             print(f"| {folder.name} | {hit[0]:,} | {hit[1]:.0f} | {'yes' if hit[1] <= BAR_SECONDS else 'no'} |")
 

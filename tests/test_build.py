@@ -120,7 +120,7 @@ def test_every_shipped_recipe_is_valid():
         recipe = load_recipe(path)
         assert recipe.name == name and description
     tasks = {load_recipe(p).env for _, _, p in recipes}
-    assert {"bin-picking-v3", "button-press-v3", "door-open-v3", "drawer-open-v3", "plate-slide-v3", "sweep-into-v3"} <= tasks
+    assert SIX_TASKS <= tasks
 
 
 @pytest.mark.parametrize(
@@ -197,9 +197,7 @@ def test_a_recipe_without_an_oracle_says_what_it_would_train_and_waits_for_train
     assert (tmp_path / "cli" / "zoo" / "zoo.json").is_file() and (tmp_path / "cli" / "rollouts.h5").is_file()
 
 
-# Shipped zoos whose oracle missed the 0.95 bar (its best confirmed success), their milestones on
-# target: their recipes build from a clone, and datasets/README.md and the CARD say so.
-ORACLE_BELOW_BAR = {"bin-picking-v3": 0.84}
+SIX_TASKS = {"bin-picking-v3", "button-press-v3", "door-open-v3", "drawer-open-v3", "plate-slide-v3", "sweep-into-v3"}
 
 
 def test_shipped_zoos_are_on_target_and_their_recipes_use_them():
@@ -207,8 +205,7 @@ def test_shipped_zoos_are_on_target_and_their_recipes_use_them():
 
     oracles = oracles_dir()
     shipped = {p.name: load_zoo(p) for p in sorted(oracles.iterdir()) if (p / "zoo.json").is_file()}
-    assert shipped
-    readme = (Path(__file__).resolve().parents[1] / "datasets" / "README.md").read_text()
+    assert set(shipped) == SIX_TASKS  # PPL's six tasks, each with its zoo
     for name, zoo in shipped.items():
         if "selection" not in zoo.meta:
             continue  # a zoo made before milestones were chosen by confirmed rate
@@ -217,15 +214,9 @@ def test_shipped_zoos_are_on_target_and_their_recipes_use_them():
         for target in (0.2, 0.5):
             entry = zoo.get(str(target))
             assert entry.within_tolerance is True and abs(entry.success_rate - target) <= 0.1 + 1e-9, (name, target)
-        if name in ORACLE_BELOW_BAR:  # shipped with its best confirmed oracle, and said so where users look
-            assert zoo.oracle.success_rate == pytest.approx(ORACLE_BELOW_BAR[name]) and zoo.oracle.success_rate < 0.95
-            assert len(zoo.meta["warnings"]) == 1 and "below the bar" in zoo.meta["warnings"][0], name
-            assert f"{name}" in readme and f"{ORACLE_BELOW_BAR[name]:.2f}" in readme and "below the 0.95 bar" in readme
-            assert "below the bar" in (zoo.folder / "CARD.md").read_text()
-        else:
-            assert zoo.meta["warnings"] == [], name
-            assert all(e.within_tolerance is True for e in zoo.entries), name
-            assert zoo.oracle.success_rate >= 0.95
+        assert zoo.meta["warnings"] == [], name
+        assert all(e.within_tolerance is True for e in zoo.entries), name
+        assert zoo.oracle.success_rate >= 0.95 and zoo.oracle.success_episodes >= 100, name
         assert (zoo.folder / "CARD.md").is_file() and (zoo.folder / "learning_curve.png").is_file()
     for _, _, path in list_recipes():
         recipe = load_recipe(path)

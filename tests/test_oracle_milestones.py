@@ -138,7 +138,7 @@ def test_record_and_build_say_when_a_milestone_is_off_target(tmp_path):
 
 
 def test_build_says_when_the_labelling_oracle_is_below_the_bar(tmp_path):
-    """A shipped zoo may carry an oracle under the bar (bin-picking-v3): a build labelling with it says so."""
+    """A zoo may carry an oracle under the bar (a user's short run): a build labelling with it says so."""
     import json
 
     from pplkit.build.builder import build

@@ -51,9 +51,12 @@ def plot_learning_curve(folder: Path, out: Path, title: str) -> None:
         pts = sorted((r["step"], r["value"]) for r in evals if r["phase"] == phase)
         if pts:
             ax.plot([p[0] for p in pts], [p[1] for p in pts], **style)
+    chosen: dict[tuple[int, float], list[str]] = {}  # one label per point: the oracle is often a milestone too
     for e in zoo.entries:
-        ax.plot([e.train_step], [e.success_rate], marker="*", markersize=13, linestyle="none", color="crimson")
-        ax.annotate(e.id.split("-")[-1], (e.train_step, e.success_rate), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        chosen.setdefault((e.train_step, e.success_rate), []).append(e.id.split("-")[-1])
+    for (step, rate), names in chosen.items():
+        ax.plot([step], [rate], marker="*", markersize=13, linestyle="none", color="crimson")
+        ax.annotate(" / ".join(names), (step, rate), textcoords="offset points", xytext=(4, 4), fontsize=8)
     for t in zoo.meta.get("milestones", []):
         ax.axhline(t, color="grey", linewidth=0.6, linestyle=":")
     ax.set_xlabel("environment steps")
