@@ -2,6 +2,7 @@
 
 In one run, one torch thread each:
 
+* **where a step's time goes** (:func:`step_profile`), on the first live task;
 * **bare SB3** ``SAC.learn`` steps/s on each live task over ``--bare-steps`` steps (same 256×256
   net): the pace of this machine now, the reference the other rows are read against; and the
   same with torch's fused Adam (a profile of a training step here put 18 % of it in the
@@ -55,6 +56,79 @@ def bare_steps_per_second(task: str, steps: int, fused: bool = False) -> float:
     start = time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)
     return steps / (time.perf_counter() - start)
+
+
+def step_profile(task: str, steps: int) -> dict[str, float]:
+    """Milliseconds per environment step by part, for the shipped recipe plus expert labels.
+
+    A ``DemoSAC`` as ``oracle train`` builds it (20 scripted demos, half of each batch, cloning
+    weight 0.4 ``mse+nll``, fused Adam, expert labels) learns ``steps`` steps after 300 of
+    warm-up, with timers wrapped around the env's step, the action sampling, the buffer's add
+    (expert labels included) and samples, ``backward`` and the optimizers' steps; the SAC update
+    and the cloning step are told apart by wrapping SB3's ``SAC.train``.
+    """
+    import stable_baselines3
+
+    from pplkit.envs import describe_env, make_env
+    from pplkit.oracle.demos import collect_scripted_demos, scripted_policy
+    from pplkit.oracle.replay import DemoSAC, install_demos, install_expert
+
+    desc = describe_env(task, seed=0)
+    model = DemoSAC("MlpPolicy", make_env(desc), buffer_size=steps + 1000, learning_starts=100, seed=0, device="cpu",
+                    policy_kwargs={"net_arch": [256, 256], "optimizer_kwargs": {"fused": True}}, verbose=0)
+    model.demo_bc, model.demo_bc_loss = 0.4, "mse+nll"
+    install_demos(model, collect_scripted_demos(desc, 20, seed=30000), 0.5)
+    install_expert(model, scripted_policy(task))
+    model.learn(300)  # warm-up: allocations, first gradient steps
+
+    totals: dict[str, float] = {}
+    phase = ["collect"]
+
+    def timed(name: str, fn: Any, set_phase: str | None = None) -> Any:
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            before = phase[0]
+            if set_phase is not None:
+                phase[0] = set_phase
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                key = name if set_phase is not None else f"{phase[0]}: {name}"
+                totals[key] = totals.get(key, 0.0) + time.perf_counter() - start
+                phase[0] = before
+        return wrapper
+
+    buffer, env = model.replay_buffer, model.get_env()
+    assert env is not None
+    env.step = timed("env.step", env.step)  # type: ignore[method-assign]
+    model._sample_action = timed("actor forward (acting)", model._sample_action)  # type: ignore[method-assign]
+    buffer.add = timed("buffer add + expert label", buffer.add)  # type: ignore[method-assign]
+    for name in ("sample", "sample_demos", "sample_expert_labels"):
+        setattr(buffer, name, timed("buffer samples", getattr(buffer, name)))
+    for opt in (model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer):
+        opt.step = timed("optimizer steps", opt.step)  # type: ignore[method-assign]
+    sac_train, demo_train, backward = stable_baselines3.SAC.train, DemoSAC.train, torch.Tensor.backward
+    stable_baselines3.SAC.train = timed("SAC update", sac_train, set_phase="SAC update")  # type: ignore[method-assign]
+    DemoSAC.train = timed("train (SAC update + cloning)", demo_train, set_phase="cloning")  # type: ignore[method-assign]
+    torch.Tensor.backward = timed("backward", backward)  # type: ignore[method-assign]
+    try:
+        start = time.perf_counter()
+        model.learn(steps, reset_num_timesteps=False)
+        wall = time.perf_counter() - start
+    finally:
+        stable_baselines3.SAC.train, DemoSAC.train, torch.Tensor.backward = sac_train, demo_train, backward
+    parts = {k: v for k, v in totals.items() if ":" in k}
+    sac = totals.get("SAC update", 0.0)
+    cloning = totals.get("train (SAC update + cloning)", 0.0) - sac
+    inside = {"SAC update": sac, "cloning": cloning}
+    rows = {}
+    for where, total in inside.items():
+        mine = {k: v for k, v in parts.items() if k.startswith(where + ":")}
+        rows.update(mine)
+        rows[f"{where}: forwards, losses, Python"] = total - sum(mine.values())
+    rows.update({k: v for k, v in parts.items() if k.startswith("collect:")})
+    rows["collect: callbacks, bookkeeping"] = wall - sum(rows.values())
+    return {k: 1000.0 * v / steps for k, v in rows.items()} | {"total": 1000.0 * wall / steps}
 
 
 def first_confirmation(folder: Path, bar: float = BAR) -> tuple[int, float] | None:
@@ -111,6 +185,18 @@ def main() -> None:
     if unknown:
         parser.error(f"unknown task or variant: {', '.join(unknown)}")
     budget, bare_steps = (6000, 300) if args.quick else (args.budget, args.bare_steps)
+
+    profile = step_profile(live[0] if live else "drawer-open-v3", bare_steps)
+    print(f"where a training step's time goes: {live[0] if live else 'drawer-open-v3'}, the shipped recipe + expert "
+          f"labels, fused Adam, {bare_steps:,} steps after 300 of warm-up, 1 torch thread")
+    print()
+    print("| part | ms per env step | share |")
+    print("|---|---|---|")
+    for part, ms in sorted(profile.items(), key=lambda kv: -kv[1]):
+        if part != "total":
+            print(f"| {part} | {ms:.2f} | {ms / profile['total']:.0%} |")
+    print(f"| **total** | {profile['total']:.2f} ({1000 / profile['total']:.1f} steps/s) | 100% |")
+    print()
 
     print(f"bare SB3 SAC (256×256, 1 torch thread), {bare_steps:,} steps after 200 of warm-up")
     print()

@@ -112,7 +112,7 @@ def train(
     the target is kept; the oracle is the best confirmed checkpoint. Training stops early once
     a checkpoint confirms --oracle-bar.
 
-    Example: pplkit oracle train --task drawer-open-v3 --demos scripted:20 --steps 100000 --eval-every 1000 --out runs/drawer
+    Example: pplkit oracle train --task drawer-open-v3 --demos scripted:20 --demo-bc 0.4 --expert-labels --steps 100000 --out runs/drawer
     """
     from pplkit.oracle.train import train_options, train_oracle
 
