@@ -81,7 +81,7 @@ bench-scale: install-test
 	OMP_NUM_THREADS=1 $(PY) -m benchmarks.bench_scale $(BENCH_SCALE_ARGS)
 
 # Time to a confirmed 95% oracle: bare steps/s of all six Meta-World tasks, live trainings with demos,
-# with expert labels and without (make bench: drawer-open-v3, about half an hour on 2 cores).
+# with expert labels and without (make bench: drawer-open-v3, about 8 minutes).
 # BENCH_ORACLE_ARGS="--live all" trains all six (a few hours).
 BENCH_ORACLE_ARGS ?=
 bench-oracle: install-test

@@ -20,7 +20,7 @@ In one run, one torch thread each:
 The bar of the issue is ≥ 0.95 within 30 minutes of wall time on the 2-core machine.
 
 Run: ``python -m benchmarks.bench_oracle_time [--live drawer-open-v3|all] [--variants demos,expert,scratch]
-[--budget 40000] [--quick]`` (``make bench`` runs the default, about half an hour; ``make bench-oracle``
+[--budget 40000] [--quick]`` (``make bench`` runs the default, about 8 minutes; ``make bench-oracle``
 passes ``BENCH_ORACLE_ARGS``, e.g. ``--live all`` for every task, a few hours; ``--quick`` uses a
 6,000-step budget, too few to reach the bar, and 300 bare steps).
 """
