@@ -70,14 +70,21 @@ def step_profile(task: str, steps: int) -> dict[str, float]:
     import stable_baselines3
 
     from pplkit.envs import describe_env, make_env
-    from pplkit.oracle.demos import collect_scripted_demos, scripted_policy
+    from pplkit.oracle.demos import (
+        DEFAULT_DEMO_SHARE,
+        DEMO_SEED_OFFSET,
+        collect_scripted_demos,
+        parse_demos,
+        scripted_policy,
+    )
     from pplkit.oracle.replay import DemoSAC, install_demos, install_expert
 
     desc = describe_env(task, seed=0)
     model = DemoSAC("MlpPolicy", make_env(desc), buffer_size=steps + 1000, learning_starts=100, seed=0, device="cpu",
-                    policy_kwargs={"net_arch": [256, 256], "optimizer_kwargs": {"fused": True}}, verbose=0)
-    model.demo_bc, model.demo_bc_loss = 0.4, "mse+nll"
-    install_demos(model, collect_scripted_demos(desc, 20, seed=30000), 0.5)
+                    policy_kwargs={"net_arch": [256, 256], "optimizer_kwargs": {"fused": RECIPE["fused_adam"]}}, verbose=0)
+    model.demo_bc, model.demo_bc_loss = RECIPE["demo_bc"], RECIPE["demo_bc_loss"]
+    episodes = parse_demos(RECIPE["demos"]).episodes or 0
+    install_demos(model, collect_scripted_demos(desc, episodes, seed=DEMO_SEED_OFFSET), DEFAULT_DEMO_SHARE)
     install_expert(model, scripted_policy(task))
     model.learn(300)  # warm-up: allocations, first gradient steps
 

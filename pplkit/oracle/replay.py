@@ -66,8 +66,7 @@ class DemoReplayBuffer(ReplayBuffer):
     def sample_expert_labels(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         """``n`` online (observation, expert action) rows drawn uniformly (numpy's global RNG)."""
         assert self.expert_actions is not None and self.size() > 0
-        upper = self.buffer_size if self.full else self.pos
-        idx = np.random.randint(0, upper, size=n)
+        idx = np.random.randint(0, self.size(), size=n)
         env = np.random.randint(0, self.n_envs, size=n)
         return self.to_torch(self.observations[idx, env].astype(np.float32)), self.to_torch(self.expert_actions[idx, env])
 

@@ -272,12 +272,11 @@ def validate_config(config: TrainConfig) -> tuple[EnvDescription, tuple[float, .
     desc = config.description()
     if config.demo_bc > 0 and config.demos is None:
         raise PplkitError("demo-bc needs demonstrations", "pass --demos scripted:N (or a rollouts file)")
-    if config.expert_labels and (config.demo_bc <= 0 or config.demos is None
-                                 or parse_demos(config.demos).kind != "scripted"):
+    source = parse_demos(config.demos) if config.demos is not None else None
+    if config.expert_labels and (config.demo_bc <= 0 or source is None or source.kind != "scripted"):
         raise PplkitError("expert-labels needs a scripted expert and a cloning weight",
                           "pass --demos scripted:N --demo-bc 0.4 with --expert-labels")
-    if config.demos is not None:
-        source = parse_demos(config.demos)
+    if source is not None:
         if source.kind == "scripted":
             scripted_policy(desc.env_id)  # raises where the env has no scripted expert
         elif not Path(source.path or "").is_file():
