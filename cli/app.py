@@ -9,6 +9,7 @@ from __future__ import annotations
 import typer
 
 from pplkit._version import __version__
+from pplkit.cli import audit as audit_cmds
 from pplkit.cli import build as build_cmds
 from pplkit.cli import export as export_cmds
 from pplkit.cli import inspect as inspect_cmds
@@ -24,7 +25,7 @@ app = typer.Typer(
     name="pplkit",
     help=(
         "Offline preference datasets with regret labels and policy labels (CPL / PPL).\n\n"
-        "Pipeline: oracle train → record → label → (render) → export → pplkit.load.\n\n"
+        "Pipeline: oracle train → record → label → (audit, oracle refit) → (render) → export → pplkit.load.\n\n"
         "Example: pplkit info rollouts.h5"
     ),
     no_args_is_help=True,
@@ -53,6 +54,7 @@ oracle_cmds.register(app)
 oracle_show_cmds.register(oracle_cmds.oracle_app)
 record_cmds.register(app)
 label_cmds.register(app)
+audit_cmds.register(app)
 render_cmds.register(app)
 export_cmds.register(app)
 build_cmds.register(app)

@@ -54,7 +54,7 @@ def build(
         False, "--train", help="Allow training an oracle where a recipe has no zoo (otherwise the build stops and says "
                                "what it would train, and for how long)."),
 ) -> None:
-    """Run oracle → record → label → (images) → export from TOML recipes; re-runs skip what is up to date.
+    """Run oracle → record → (refit) → label → (images) → export from TOML recipes; re-runs skip what is up to date.
 
     Without --ray everything runs in this process. With --ray ADDRESS the independent units
     run on Ray and this process writes every file: the same files as without it.
@@ -103,7 +103,10 @@ def build(
             rate = f"{p.frames_this_run / p.elapsed_s:,.1f} frames/s" if p.elapsed_s > 0 and p.frames_this_run else "frames"
             bar.update(task, completed=p.frames_done, total=p.frames_total, info=rate)
 
-        return {"record": record_progress, "images": images_progress}.get(stage, label_progress)
+        def refit_progress(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total, info="critic steps")
+
+        return {"record": record_progress, "images": images_progress, "refit": refit_progress}.get(stage, label_progress)
 
     executor = None
     if ray is not None:

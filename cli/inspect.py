@@ -9,6 +9,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from pplkit.label.analysis import format_score
+from pplkit.label.kl_bound import summary_line
 from pplkit.storage.validate import validate_file
 from pplkit.summary import summarize_file
 
@@ -76,10 +78,16 @@ def info(
             s.add_column(p, overflow="fold")
         for name, v in sorted(lb["scores"].items()):
             s.add_row(name, *[
-                f"{v['per_policy'][p]['mean']:.3f} ± {v['per_policy'][p]['std']:.3f}" if p in v["per_policy"] else "—"
-                for p in policies
+                f"{format_score(v['per_policy'][p]['mean'])} ± {format_score(v['per_policy'][p]['std'])}"
+                if p in v["per_policy"] else "—" for p in policies
             ])
         console.print(s)
+        from pplkit.cli.label import print_kl_share
+
+        print_kl_share(console, lb.get("kl_share"))
+        floor = summary_line(lb.get("kl_log_std_min"))
+        if floor:
+            console.print(f"KL log-std floor of policy-regret: {floor}")
         agreement = lb.get("agreement") or {}
         models = agreement.get("models") or []
         if len(models) > 1:

@@ -11,7 +11,8 @@ from rich.table import Table
 
 from pplkit.cli.options import with_config_options
 from pplkit.errors import PplkitError
-from pplkit.label.analysis import analyze_labels, plot_labels
+from pplkit.label.analysis import analyze_labels, format_score, kl_share_table, plot_labels
+from pplkit.label.kl_bound import summary_line
 from pplkit.label.labeller import LabelConfig, label_rollouts, load_label_oracle
 from pplkit.options import options_from_mapping
 from pplkit.storage.atomic import check_output_folder
@@ -69,6 +70,9 @@ def _print_result(labels, out: Path) -> None:  # type: ignore[no-untyped-def]
     bt = labels.provenance.get("label", {}).get("bradley_terry")
     if bt:
         head.add_row("bradley-terry", f"τ = {bt['temperature']:.4g} (from {bt['parameter']} = {bt['value']:g})")
+    floor = summary_line(info["kl_log_std_min"])
+    if floor:
+        head.add_row("KL log-std floor", floor)
     head.add_row("policy labels", str(info["policy_labels"] or "none"))
     head.add_row("content_sha256", str(labels.attrs.get("content_sha256", "")))
     out_console.print(head)
@@ -79,8 +83,25 @@ def _print_result(labels, out: Path) -> None:  # type: ignore[no-untyped-def]
     for p in policies:
         t.add_column(p, overflow="fold")
     for name, per in dist.items():
-        t.add_row(name, *[f"{per[p]['mean']:.3f} ± {per[p]['std']:.3f}" if p in per else "—" for p in policies])
+        t.add_row(name, *[f"{format_score(per[p]['mean'])} ± {format_score(per[p]['std'])}" if p in per else "—"
+                          for p in policies])
     out_console.print(t)
+    print_kl_share(out_console, info["kl_share"])
+
+
+def print_kl_share(console: Console, share: dict | None) -> None:
+    """The policy-regret parts per behaviour policy and the share of the score that is KL (if stored)."""
+    if not share:
+        return
+    columns, rows = kl_share_table(share)
+    t = Table(title="policy-regret parts per behaviour policy (segment means)",
+              caption="KL % = the share of the score that is KL: the mean of |KL + KL tail| / "
+                      "(|advantage| + |entropy| + |KL + KL tail|)")
+    for i, c in enumerate(columns):
+        t.add_column(c, overflow="fold", justify="left" if i == 0 else "right")
+    for row in rows:
+        t.add_row(*row)
+    console.print(t)
 
 
 def plot(

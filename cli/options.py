@@ -24,11 +24,12 @@ from pplkit.options import OptionField, option_fields
 
 def _cli_type(field: OptionField) -> Any:
     """What Typer parses the option as: a list is the flag repeated (each may be a comma list), a
-    table one text; the schema converts and checks them."""
+    table one text, a number with its own parser (``--kl-log-std-min none``) one text too; the
+    schema converts and checks them."""
     if field.kind is tuple:
         return list[str] | None
-    if field.kind is dict:
-        return str | None
+    if field.kind is dict or (field.info.parse is not None and field.kind in (int, float)):
+        return str | None  # its own parser reads the text (a number, or a word such as none)
     return field.kind | None
 
 

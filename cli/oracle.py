@@ -1,4 +1,4 @@
-"""``pplkit oracle train | eval | pack``: SAC oracle with a zoo of success-milestone checkpoints."""
+"""``pplkit oracle train | eval | pack | refit | card``: SAC oracle with a zoo of success-milestone checkpoints."""
 
 from __future__ import annotations
 
@@ -15,12 +15,13 @@ from pplkit.cli.errors import on_interrupt
 from pplkit.cli.options import command_line, with_config_options
 from pplkit.cli.policies import POLICY_HELP, policy_keys
 from pplkit.errors import PplkitError
+from pplkit.oracle.refit import RefitConfig
 from pplkit.oracle.train import TrainConfig
 
 console = Console()
 oracle_app = typer.Typer(
     name="oracle",
-    help="Train a SAC oracle and its policy zoo; evaluate and pack zoos.\n\n"
+    help="Train a SAC oracle and its policy zoo; evaluate, pack and refit zoos.\n\n"
          "Example: pplkit oracle train --task button-press-v3 --steps 120000 --out runs/bp",
     no_args_is_help=True,
 )
@@ -197,6 +198,77 @@ def pack(
     before = sum(b for b, _ in sizes.values())
     after = sum(a for _, a in sizes.values())
     console.print(f"{len(sizes)} checkpoint file(s): {before / 1e6:.2f} MB → {after / 1e6:.2f} MB")
+
+
+@oracle_app.command("refit")
+@with_config_options(RefitConfig)
+def refit(
+    zoo: Path = typer.Argument(..., help="The zoo whose oracle's critics are refit (the --out of pplkit oracle train or pack)."),
+    rollouts: list[Path] = typer.Argument(..., help="Rollouts files (pplkit record) of the zoo's task."),
+    out: Path = typer.Option(..., "--out", "-o", help="New zoo folder to write (absent or empty)."),
+    force: bool = typer.Option(False, "--force", help="Replace an earlier refit zoo in --out (nothing else)."),
+    options: dict[str, Any] | None = None,
+) -> None:
+    """Refit the oracle's critics on recorded rollouts (CPL): a new zoo with the same policies.
+
+    The rollouts' transitions, and fresh episodes of the oracle (--online-share of each
+    batch), train the twin critics with SB3's SAC critic update for --steps gradient steps;
+    the actor and alpha stay frozen, so the policies and KL terms do not change. The table
+    shows the TD error on the rollouts and on held-out oracle episodes before and after;
+    zoo.json's refit record keeps them with the parent's and the rollouts' checksums.
+    Label with the new zoo as with any: pplkit label ROLLOUTS.h5 --oracle ZOO2.
+
+    Example: pplkit oracle refit runs/drawer runs/drawer-rollouts.h5 --steps 20000 --out runs/drawer-refit
+    """
+    from pplkit.options import options_from_mapping
+    from pplkit.oracle.refit import refit_zoo
+
+    given = options_from_mapping(RefitConfig, dict(options or {}), "the command line", flags=True)
+    if "steps" not in given:
+        raise PplkitError("no --steps given", "pass the gradient steps of the refit, e.g. --steps 20000")
+    config = RefitConfig(**given)
+    config.check()
+    command = command_line(["pplkit", "oracle", "refit"], RefitConfig, given, before=[str(zoo), *map(str, rollouts)],
+                           after=["--out", str(out)] + (["--force"] if force else []))
+    bar = Progress(TextColumn("[bold]critic refit"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+                   TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False)
+    task = bar.add_task("refit", total=config.steps, rate="")
+    t0 = time.perf_counter()
+
+    def progress(done: int, total: int) -> None:
+        rate = done / max(time.perf_counter() - t0, 1e-9)
+        bar.update(task, completed=done, total=total, rate=f"{rate:,.0f} steps/s")
+
+    def notify(line: str) -> None:
+        bar.console.print(f"[dim]{line}[/]", soft_wrap=True, highlight=False)
+
+    on_interrupt(f"nothing was written to {out} (the new zoo appears only when the refit is done)")
+    with bar:
+        result = refit_zoo(zoo, rollouts, out, config, replace=force, progress=progress, notify=notify, command=command)
+    console.print(_td_table(result.record))
+    t = Table(title=f"refit zoo {result.zoo.folder}")
+    for col in ("id", "role", "checkpoint"):
+        t.add_column(col, overflow="fold")
+    for e in result.zoo.entries:
+        t.add_row(e.id, e.role + (" (refit)" if e.sha256 == result.record["checkpoint_sha256"] else ""), e.path)
+    console.print(t)
+
+
+def _td_table(record: dict[str, Any]) -> Table:
+    """TD error before and after, one row per data set (80 columns)."""
+    td = record["td_error"]
+    t = Table(title=f"TD error (mean squared Bellman error) of {record['oracle_id']}, {record['steps']:,} steps")
+    for col, justify in (("data", "left"), ("transitions", "right"), ("before", "right"), ("after", "right"),
+                         ("after/before", "right")):
+        t.add_column(col, justify=justify, overflow="fold")
+    names = {"rollouts": "rollouts (trained on)", "online_oracle": "online oracle (trained on)",
+             "heldout_oracle": "held-out oracle"}
+    for key, name in names.items():
+        if key in td:
+            row = td[key]
+            ratio = row["after"] / row["before"] if row["before"] else float("nan")
+            t.add_row(name, f"{row['transitions']:,}", f"{row['before']:.4g}", f"{row['after']:.4g}", f"{ratio:.3f}")
+    return t
 
 
 @oracle_app.command("card")

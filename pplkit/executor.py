@@ -8,6 +8,7 @@ ran its units. The stages decide what a unit is (:func:`pplkit.record.record_rol
 :func:`pplkit.label.critic_pass.estimate_steps`, :func:`pplkit.build.build`); this module only runs them.
 
 * :class:`LocalExecutor` runs units one after another in this process.
+* :class:`ProcessExecutor` runs them in local worker processes (``pplkit audit --processes``).
 * :class:`pplkit.build.ray_executor.RayExecutor` submits them as Ray tasks (``pplkit build
   --ray``); the stages see only this interface, so none of them imports Ray.
 
@@ -140,6 +141,71 @@ class LocalExecutor(Executor):
             results.append(unit.fn(*unit.args))
             if on_result is not None:
                 on_result(i, results[-1])
+        return results
+
+
+def _init_worker() -> None:
+    # Ctrl-C goes to the driver, which stops the workers itself (no traceback from each of them);
+    # one BLAS/torch thread per worker: the workers are the parallelism.
+    import os
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+class ProcessExecutor(Executor):
+    """Units in ``processes`` fresh local worker processes (spawn), results handed back as they finish.
+
+    The driver calls :meth:`run` from one thread. A few units are in flight per worker; on
+    any error (Ctrl-C included) the workers are stopped at once instead of finishing theirs.
+    """
+
+    def __init__(self, processes: int) -> None:
+        super().__init__()
+        self.parallelism = max(1, int(processes))
+        self.in_process = False
+
+    def run(self, units: Sequence[Unit], on_result: OnResult | None = None) -> list[Any]:
+        import concurrent.futures
+        import multiprocessing
+        from concurrent.futures.process import BrokenProcessPool
+
+        from pplkit.errors import PplkitError
+
+        results: list[Any] = [None] * len(units)
+        if not units:
+            return results
+        pool = concurrent.futures.ProcessPoolExecutor(max_workers=min(self.parallelism, len(units)),
+                                                      mp_context=multiprocessing.get_context("spawn"),
+                                                      initializer=_init_worker)
+        try:
+            pending: dict[Any, int] = {}
+            queue = list(range(len(units)))
+            while queue or pending:
+                if self.stopped:
+                    raise Cancelled()
+                while queue and len(pending) < 2 * self.parallelism:
+                    i = queue.pop(0)
+                    pending[pool.submit(units[i].fn, *units[i].args)] = i
+                finished, _ = concurrent.futures.wait(pending, return_when=concurrent.futures.FIRST_COMPLETED)
+                for future in finished:
+                    i = pending.pop(future)
+                    try:
+                        results[i] = future.result()
+                    except BrokenProcessPool as exc:
+                        raise PplkitError(f"a worker process died running {units[i].name} (out of memory?)",
+                                          "rerun with --resume to continue, with fewer --processes") from exc
+                    if on_result is not None:
+                        on_result(i, results[i])
+        except BaseException:
+            workers = list(getattr(pool, "_processes", {}).values())  # the pool offers no public kill
+            pool.shutdown(wait=False, cancel_futures=True)
+            for p in workers:
+                with contextlib.suppress(Exception):
+                    p.terminate()
+            raise
+        pool.shutdown(wait=True)
         return results
 
 

@@ -379,7 +379,7 @@ class PreferenceDataset:
 
     @property
     def label_definitions(self) -> int:
-        """The file's ``label_definitions`` (docs/SCHEMA.md): 2 for current labels, 1 for files written before it."""
+        """The file's ``label_definitions`` (docs/SCHEMA.md): 3 for current labels, 1 for files written before it."""
         try:
             return int(self.attrs.get("label_definitions", 1))
         except (TypeError, ValueError) as exc:

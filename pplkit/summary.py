@@ -98,6 +98,8 @@ def summarize_labels(lb: Any) -> dict[str, Any]:
     return {
         "agreement": analysis["agreement"],
         "flip_probability": analysis.get("flip_probability"),
+        "kl_share": analysis.get("kl_share"),
+        "kl_log_std_min": analysis.get("kl_log_std_min"),
         "segments": lb.n_segments,
         "pairs": lb.n_pairs,
         "segment_length": lb.length,

@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # the executor interface, sizes, data paths, the version).
 CORE = {"pplkit._version", "pplkit.errors", "pplkit.envs", "pplkit.sizes", "pplkit.executor", "pplkit.data",
         "pplkit.distributions", "pplkit.threads", "pplkit.options", "pplkit.rollout"}
-STAGE_PACKAGES = ("storage", "oracle", "record", "render", "label", "export", "build", "teacher")
+STAGE_PACKAGES = ("storage", "oracle", "record", "render", "label", "audit", "export", "build", "teacher")
 ALLOWED: dict[str, set[str]] = {
     "core": {"core"},
     "storage": {"core", "storage"},
@@ -31,13 +31,15 @@ ALLOWED: dict[str, set[str]] = {
     "record": {"core", "storage", "oracle", "record"},
     "render": {"core", "storage", "record", "render"},
     "label": {"core", "storage", "oracle", "record", "label"},
+    "audit": {"core", "storage", "oracle", "record", "label", "export", "audit"},
     "export": {"core", "storage", "oracle", "record", "label", "export"},
     "loader": {"core", "storage", "loader"},
     "summary": {"core", "storage", "label", "summary"},
     "build": {"core", "storage", "oracle", "record", "render", "label", "export", "build"},
     "teacher": {"core", "storage", "oracle", "record", "label", "teacher"},
     "root": {"core", "loader", "root"},
-    "cli": {"core", "storage", "oracle", "record", "render", "label", "export", "loader", "summary", "build", "cli"},
+    "cli": {"core", "storage", "oracle", "record", "render", "label", "audit", "export", "loader", "summary", "build",
+            "cli"},
 }
 # Third-party modules only one part may import: Ray stays behind the executor interface.
 ONLY_IN = {"ray": {"pplkit.build.ray_executor"}}
@@ -240,7 +242,7 @@ def test_cycles_are_found():
 
 
 def test_stage_packages_name_entry_point_config_and_output():
-    for package in ("oracle", "record", "label", "export", "build", "teacher"):
+    for package in ("oracle", "record", "label", "audit", "export", "build", "teacher"):
         doc = ast.get_docstring(ast.parse((ROOT / "pplkit" / package / "__init__.py").read_text())) or ""
         for word in ("Entry point:", "Config:", "Output:"):
             assert word in doc, f"pplkit/{package}/__init__.py's docstring lacks {word!r}"

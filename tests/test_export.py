@@ -564,7 +564,7 @@ def test_a_dataset_file_is_a_source_too(files, tmp_path):
     with h5py.File(ds, "r") as f, h5py.File(tmp_path / "again.h5", "r") as g:
         assert f.attrs["reference_scores"] == g.attrs["reference_scores"]
         assert f.attrs["content_sha256"] == g.attrs["content_sha256"] == again.details["content_sha256"]
-        assert g.attrs["label_definitions"] == 2
+        assert g.attrs["label_definitions"] == 3
     # a dataset of an older pplkit: reference scores without num_episodes (made by the old
     # definition) are recomputed, and the file reads as label definitions 1
     import pplkit
@@ -624,3 +624,22 @@ def test_pipeline_record_label_export_load(tmp_path):
     ref = ds.reference_scores
     assert ref["random"]["source"] == "rollouts" and ref["oracle"]["source"] == "rollouts"  # found via provenance
     assert ref["oracle"]["policy"].endswith("oracle+det")
+
+
+def test_hdf5_export_carries_the_score_parts(files, tmp_path):
+    # score_parts/* travel like scores_stderr/*: the labels' arrays, copied as they are
+    lb = files.labels
+    s = lb.scores["advantage"]
+    parts = {"advantage.first": s * 0.75, "advantage.second": s * 0.25}
+    with_parts = tmp_path / "labels-parts.h5"
+    from pplkit.storage.labels import write_labels
+
+    write_labels(with_parts, dataclasses.replace(lb, score_parts=parts))
+    out = tmp_path / "dataset.h5"
+    export_hdf5(with_parts, out)
+    assert validate_file(out).ok, validate_file(out).problems
+    with h5py.File(out, "r") as f:
+        assert sorted(k for k in f["score_parts"]) == sorted(parts)
+        for name, values in parts.items():
+            np.testing.assert_array_equal(f[f"score_parts/{name}"][()], values)
+    assert read_labels(out).score_parts.keys() == parts.keys()

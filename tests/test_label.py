@@ -87,7 +87,7 @@ def test_labels_record_their_definitions_and_the_truncation_tail(files, model, t
     out = tmp_path / "labels.h5"
     labels = label_rollouts(files / "mixed.h5", oracle(model), out, FULL)
     with h5py.File(out, "r") as f:
-        assert f.attrs["label_definitions"] == 2
+        assert f.attrs["label_definitions"] == 3
         assert np.isnan(f["policy_labels"].attrs["noise_sigma"])  # true labels: no σ (the schema's missing float)
     tail = labels.provenance["scores"]["truncation_tail"]
     assert tail["method"] == "bootstrap" and tail["window"] == 100 and tail["used"] is True
@@ -112,10 +112,10 @@ def test_labels_record_their_definitions_and_the_truncation_tail(files, model, t
         del f.attrs["label_definitions"]
     assert read_labels(out).definitions == 1
     with h5py.File(out, "r+") as f:
-        f.attrs["label_definitions"] = 3
+        f.attrs["label_definitions"] = 4
     from pplkit.errors import DatasetFileError
 
-    with pytest.raises(DatasetFileError, match="label definitions 3; this pplkit knows up to 2"):
+    with pytest.raises(DatasetFileError, match="label definitions 4; this pplkit knows up to 3"):
         read_labels(out)
 
 

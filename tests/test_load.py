@@ -313,7 +313,7 @@ def test_episodes_policies_spaces_env_and_provenance(exported):
     ref = ds.reference_scores
     assert ref["ref_min_score"] == pytest.approx(r.episode_return[r.episode_policy == 0].mean())
     assert ref["oracle"]["source"] == "env" and ref["oracle"]["episodes"] == ref["num_episodes"] == int((r.episode_policy == 0).sum())
-    assert ds.label_definitions == 2
+    assert ds.label_definitions == 3
     lo, hi = ref["ref_min_score"], ref["ref_max_score"]
     assert ds.normalized_score(hi) == pytest.approx(1.0) and ds.normalized_score(lo) == pytest.approx(0.0)
     assert ds.has_policy_labels and ds.policy_label_mode == "true" and ds.label_score == "advantage"

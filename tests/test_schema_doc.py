@@ -48,7 +48,7 @@ def test_example_reads_a_real_file_with_h5py_only(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "dataset episode 0: 12 steps by random" in out
     assert "dataset 3 pairs; first label 0.0" in out and "obs_a (3, 4, 39)" in out
-    assert "label definitions 2" in out
+    assert "label definitions 3" in out
     # the example's gather equals the segment rows
     start = lb.segment_step_index[lb.pair_a]
     np.testing.assert_array_equal(r.observations[start[0]:start[0] + 4], r.observations[start[0] + np.arange(4)])

@@ -107,3 +107,33 @@ def test_cli_validate_exit_code_and_problem_lines(rollouts_file):
     assert "array steps/actions: checksum mismatch" in result.output
     assert result.output.strip().splitlines()[-1].startswith("error: 1 of 1 file(s) failed validation")
     assert "Traceback" not in result.output
+
+
+def test_score_parts_validate_and_parts_that_do_not_add_up_are_named(tmp_path, rollouts_file):
+    import dataclasses
+
+    from pplkit.storage.checksums import array_sha256, content_sha256
+    from pplkit.storage.labels import write_labels
+    from pplkit.storage.rollouts import read_rollouts
+
+    lb = small_labels(read_rollouts(rollouts_file))
+    s = lb.scores["advantage"]
+    lb = dataclasses.replace(lb, score_parts={"advantage.first": s - 0.25, "advantage.second": np.full(len(s), 0.25)})
+    path = tmp_path / "l.h5"
+    write_labels(path, lb)
+    report = validate_file(path)
+    assert report.ok, report.problems
+    with h5py.File(path, "a") as f:  # a consistent checksum, a part that no longer adds up
+        data = f["score_parts/advantage.second"][()] + 1.0
+        f["score_parts/advantage.second"][...] = data
+        f["score_parts/advantage.second"].attrs["sha256"] = array_sha256(data)
+        f.attrs["content_sha256"] = content_sha256(_all_sha(f))
+    report = validate_file(path)
+    assert any(p.startswith("score_parts/advantage.*: the parts do not add up to scores/advantage at 4 segment(s)")
+               for p in report.problems), report.problems
+
+
+def _all_sha(f):
+    out = {}
+    f.visititems(lambda name, obj: out.__setitem__(name, obj.attrs["sha256"]) if isinstance(obj, h5py.Dataset) else None)
+    return out

@@ -1,4 +1,4 @@
-"""``pplkit build``: run oracle → record → label → (images) → export from one recipe, incrementally.
+"""``pplkit build``: run oracle → record → (refit) → label → (images) → export from one recipe, incrementally.
 
 Each stage's output is keyed by the stage's options and the checksums of its inputs (the
 zoo.json of the oracle, the ``content_sha256`` of the rollouts and labels files). The keys
@@ -16,6 +16,7 @@ Layout of ``OUT`` (default ``builds/<recipe name>``)::
 
     zoo/            the trained policy zoo (only when the recipe trains one)
     rollouts.h5     pplkit record
+    refit-zoo/      pplkit oracle refit of the zoo on rollouts.h5 (only with a recipe's [refit]; labels and exports use it)
     labels.h5       pplkit label
     images.h5       pplkit render (only with a recipe's [images]; handed to the exports)
     dataset.h5      pplkit export hdf5 (and dataset.cpl.npz, dataset.pt.npz, minari/ …)
@@ -43,8 +44,9 @@ from pplkit.storage.atomic import atomic_output, output_lock, sweep_stale
 from pplkit.storage.checksums import file_sha256
 from pplkit.storage.h5 import open_h5, read_attr
 
-STAGES = ("oracle", "record", "label", "images", "export")
+STAGES = ("oracle", "record", "refit", "label", "images", "export")
 BUILD_FILE = "build.json"
+REFIT_DIR = "refit-zoo"  # OUT/refit-zoo: the zoo whose oracle's critics a recipe's [refit] fitted to the rollouts
 
 
 @dataclasses.dataclass
@@ -278,6 +280,29 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
     if only == "record":
         return result()
 
+    # ---- refit (optional): the oracle's critics fitted to the rollouts (CPL); labels and exports use that zoo
+    label_zoo_dir, label_zoo_sum = zoo_dir, zoo_sum
+    if recipe.refit:
+        refit_dir = out / REFIT_DIR
+        refit_config = recipe.refit_config()
+
+        def refit(resumable: bool) -> None:
+            from pplkit.oracle.refit import refit_zoo
+
+            say(f"refit: {zoo.oracle.id}'s critics, {refit_config.steps:,} steps on {rollouts_path.name} "
+                f"(online share {refit_config.online_share:g}) → {refit_dir}")
+            refit_zoo(zoo_dir, [rollouts_path], refit_dir, refit_config, replace=True,
+                      progress=progress("refit") if progress else None, command=f"pplkit build {recipe.path} (refit)")
+
+        refit_sum = stages.run("refit", _key("refit", refit_config.to_dict(), {"zoo.json": zoo_sum, "rollouts.h5": rollouts_sum}),
+                               lambda: {"zoo.json": zoo_checksum(refit_dir) or ""}, refit)["zoo.json"]
+        files["refit-zoo"] = refit_dir
+        label_zoo_dir, label_zoo_sum = refit_dir, _required(refit_sum, "refit zoo", refit_dir, "refit")
+    elif only == "refit":
+        raise PplkitError(f"recipe {recipe.name!r} has no [refit] section", "add one (steps = 20000) or run another stage")
+    if only == "refit":
+        return result()
+
     # ---- label
     labels_path = out / "labels.h5"
     config = recipe.label_config()
@@ -291,7 +316,7 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
         from pplkit.label.labeller import label_rollouts
         from pplkit.oracle.load import load_oracle
 
-        oracle = load_oracle(zoo_dir, oracle_key) if needs_oracle else None
+        oracle = load_oracle(label_zoo_dir, oracle_key) if needs_oracle else None
         for warning in off_target(zoo, [oracle_key]) if needs_oracle else []:  # the labeller, not only the behaviours
             say(f"warning: labels from {warning}")
         say(f"label: {', '.join(config.score_names)} with {oracle.id if oracle else 'no oracle'} → {labels_path}")
@@ -299,7 +324,7 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
                        command=f"pplkit build {recipe.path} (label)", executor=executor)
 
     labels_sum = stages.run("label", _key("label", {**config.to_dict(), "oracle": oracle_key if needs_oracle else None},
-                                          {"rollouts.h5": rollouts_sum, "zoo.json": zoo_sum if needs_oracle else ""}),
+                                          {"rollouts.h5": rollouts_sum, "zoo.json": label_zoo_sum if needs_oracle else ""}),
                             lambda: {"labels.h5": content_checksum(labels_path) or ""}, label)["labels.h5"]
     files["labels"] = labels_path
     labels_sum = _required(labels_sum, "labels file", labels_path, "label")
@@ -363,7 +388,7 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
                 export_hdf5(labels_path, targets[fmt], rollouts=rollouts_path,
                             reference_episodes=export_config.reference_episodes, reference_seed=export_config.reference_seed,
                             compression=export_config.compression, command=f"pplkit build {recipe.path} (export)",
-                            oracle=zoo_dir, oracle_policy=oracle_key, **frames)
+                            oracle=label_zoo_dir, oracle_policy=oracle_key, **frames)
             elif fmt == "cpl":
                 export_cpl(labels_path, targets[fmt], rollouts=rollouts_path, layout=export_config.cpl_layout,
                            compress=export_config.cpl_compress, **frames)
@@ -374,12 +399,12 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
             elif fmt == "minari":
                 export_minari(labels_path, recipe.name, root=targets[fmt], rollouts=rollouts_path, force=True,
                               reference_episodes=export_config.reference_episodes,
-                              reference_seed=export_config.reference_seed, oracle=zoo_dir, oracle_policy=oracle_key,
+                              reference_seed=export_config.reference_seed, oracle=label_zoo_dir, oracle_policy=oracle_key,
                               jpeg=export_config.minari_jpeg, **frames)
 
-    # the reference scores come from the zoo's oracle (the only checkpoint export may open)
+    # the reference scores come from the labels' zoo's oracle (the only checkpoint export may open)
     stages.run("export", _key("export", {**exp, "oracle": oracle_key}, {"labels.h5": labels_sum, "rollouts.h5": rollouts_sum,
-                                                                      "zoo.json": zoo_sum,
+                                                                      "zoo.json": label_zoo_sum,
                                                                       **({"images.h5": images_sum} if images_sum else {})}),
                lambda: {fmt: _output_checksum(targets[fmt]) for fmt in formats}, export)
     for fmt in formats:

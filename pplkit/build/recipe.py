@@ -16,6 +16,9 @@ A recipe has a ``[recipe]`` header and one section per stage::
     policies = ["0.2", "0.5"]
     episodes = 200
 
+    [refit]             # optional: refit the oracle's critics on the recorded rollouts (CPL; pplkit oracle refit)
+    steps = 20000       # the options of `pplkit oracle refit` (online_share, batch_size, ...); the seed is [recipe]'s
+
     [label]             # the options of `pplkit label` (scores, segments, pairing, ...)
     oracle = "oracle"
     scores = ["policy-regret", "advantage"]
@@ -27,6 +30,9 @@ A recipe has a ``[recipe]`` header and one section per stage::
 
     [export]
     formats = ["hdf5"]  # hdf5, cpl, pt, minari
+
+With ``[refit]`` the build runs CPL's procedure end to end: record → refit the oracle's critics
+on the recorded rollouts into ``OUT/refit-zoo`` → label (and export) with that refit oracle.
 
 Paths in a recipe are relative to the recipe file. :func:`load_recipe` checks every key
 and value (without running anything), so a typo fails before hours of training. A recipe
@@ -49,7 +55,7 @@ from pplkit.envs import describe_env
 from pplkit.errors import PplkitError
 from pplkit.options import options_from_mapping
 
-SECTIONS = ("recipe", "oracle", "record", "label", "images", "export")
+SECTIONS = ("recipe", "oracle", "record", "refit", "label", "images", "export")
 RECIPE_KEYS = ("name", "description", "env", "seed")
 DEFAULT_RENDER_PROCESSES = 2  # a build renders with 2 processes (at most the cores) unless [images] says otherwise
 
@@ -65,6 +71,8 @@ class Recipe:
         record, label, export: the options of each stage (keys with ``_``).
         images: the ``[images]`` options (:class:`pplkit.render.config.RenderConfig`'s keys);
             empty = no images.
+        refit: the ``[refit]`` options (:class:`pplkit.oracle.refit.RefitConfig`'s keys but the
+            seed); empty = label with the oracle as it is.
     """
 
     path: Path
@@ -77,6 +85,7 @@ class Recipe:
     label: dict[str, Any]
     export: dict[str, Any]
     images: dict[str, Any] = dataclasses.field(default_factory=dict)
+    refit: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     @property
     def zoo_path(self) -> Path | None:
@@ -103,6 +112,20 @@ class Recipe:
         options = {**self.record, "seed": self.seed}
         return RecordConfig(**options_from_mapping(RecordConfig, options, f"[record] of {self.path}"))
 
+    def refit_config(self) -> Any:
+        """The ``RefitConfig`` of the refit stage (the recipe's seed; ``None`` without ``[refit]``)."""
+        if not self.refit:
+            return None
+        from pplkit.oracle.refit import RefitConfig
+
+        where = f"[refit] of {self.path}"
+        if "seed" in self.refit:
+            raise PplkitError(f"{where} sets seed", "set the seed once, in [recipe]")
+        options = options_from_mapping(RefitConfig, {**self.refit, "seed": self.seed}, where)
+        if "steps" not in options:
+            raise PplkitError(f"{where} sets no steps", "add steps = 20000 (gradient steps of the critic refit)")
+        return RefitConfig(**options)
+
     def render_config(self) -> Any:
         """The ``RenderConfig`` of the images stage (``None`` without ``[images]``)."""
         if not self.images:
@@ -128,9 +151,9 @@ class Recipe:
 
 
 # The type of every value of the recipe sections that have no option schema yet (checked by
-# load_recipe before anything runs; [oracle], [record], [label], [images] and [export] are
-# checked by TrainConfig's, RecordConfig's, LabelConfig's, RenderConfig's and ExportConfig's
-# schemas, pplkit.options):
+# load_recipe before anything runs; [oracle], [record], [refit], [label], [images] and [export]
+# are checked by TrainConfig's, RecordConfig's, RefitConfig's, LabelConfig's, RenderConfig's and
+# ExportConfig's schemas, pplkit.options):
 # "int", "float" (an int is fine), "str", "str-list" (a list of strings), "str|str-list",
 # "weights" (a table of id = number), "str|bool".
 RECIPE_TYPES = {"name": "str", "description": "str", "env": "str", "seed": "int"}
@@ -244,9 +267,12 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
     export = _normalize(data.get("export", {}), f"[export] of {path}")  # checked by ExportConfig's option schema
 
     images = _normalize(data.get("images", {}), f"[images] of {path}")  # checked by RenderConfig's option schema
+    refit = _normalize(data.get("refit", {}), f"[refit] of {path}")  # checked by RefitConfig's option schema
+    if "refit" in data and not refit:
+        raise PplkitError(f"[refit] of {path} is empty", "add steps = 20000, or remove the section")
 
     recipe = Recipe(path=path, name=header["name"], description=str(header.get("description", "")), env=header["env"],
-                    seed=seed, oracle=oracle, record=record, label=label, export=export, images=images)
+                    seed=seed, oracle=oracle, record=record, label=label, export=export, images=images, refit=refit)
     check_recipe(recipe)
     return recipe
 
@@ -272,6 +298,8 @@ def check_recipe(recipe: Recipe) -> None:
                           f"({horizon} steps{', set by [record] max_episode_steps' if recipe.record.get('max_episode_steps') else ''})",
                           f"use segment_length ≤ {horizon}")
     recipe.export_config().check()
+    if recipe.refit:
+        recipe.refit_config().check()
     if recipe.images:
         check_images(recipe)
 

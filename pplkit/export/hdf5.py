@@ -2,7 +2,7 @@
 
 The file holds the rollouts' flat per-step arrays (``steps/*``, ``episodes/*``,
 ``policies/*``) and the labels (``segments/*`` — ``step_index`` is the row of a segment's
-first step —, ``scores/*``, ``scores_stderr/*``, ``pairs/*``, ``policy_labels/*``), the root
+first step —, ``scores/*``, ``scores_stderr/*``, ``score_parts/*``, ``pairs/*``, ``policy_labels/*``), the root
 attributes of both kinds, and ``reference_scores``. Segments stay references into the flat
 steps rather than per-pair copies: 20,000 overlapping 64-step segments over 100,000 steps
 would otherwise store 13× the steps (up to 64× where segments cover every window), dense

@@ -17,6 +17,11 @@ from pplkit.storage.atomic import atomic_output, check_output_folder
 from pplkit.storage.labels import Labels
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+# A score is drawn on a symlog axis when its largest distance from the median exceeds this many
+# interquartile ranges (a normal sample of 10⁴ has about 2.9; the demo's policy-regret has ~10³),
+# or its largest magnitude this many times its median magnitude (values over several decades).
+HEAVY_TAIL_RATIO = 20.0
+HEAVY_DECADES_RATIO = 1000.0
 
 
 def label_balance(labels: Labels) -> dict[str, Any]:
@@ -77,6 +82,50 @@ def score_agreement(labels: Labels) -> dict[str, Any]:
             "disagreement": (1.0 - agree).tolist(), "correlation": corr.tolist()}
 
 
+def kl_share(labels: Labels, model: str = "policy-regret") -> dict[str, dict[str, Any]] | None:
+    """How much of each behaviour policy's ``model`` score is its KL part (``None`` without stored parts).
+
+    Per policy id: ``segments``; the mean of each part (``advantage``, ``entropy``, ``kl`` —
+    the recorded future —, ``kl_tail``) and of the score; and ``kl_share``, the mean over the
+    policy's segments of |KL| / (|advantage| + |entropy| + |KL|) with KL = kl + kl_tail (0 where
+    all three are 0): 0 = no KL in the score, 1 = nothing but KL.
+    """
+    names = ("advantage", "entropy", "kl", "kl_tail")
+    parts = {n: labels.score_parts.get(f"{model}.{n}") for n in names}
+    if any(v is None for v in parts.values()) or model not in labels.scores:
+        return None
+    p = {n: np.asarray(v, dtype=np.float64) for n, v in parts.items()}
+    kl = np.abs(p["kl"] + p["kl_tail"])
+    total = np.abs(p["advantage"]) + np.abs(p["entropy"]) + kl
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(total > 0, kl / np.where(total > 0, total, 1.0), 0.0)
+    policy = np.asarray(labels.segment_policy)
+    score = np.asarray(labels.scores[model], dtype=np.float64)
+    out: dict[str, dict[str, Any]] = {}
+    for row, pol in enumerate(labels.policies):
+        sel = policy == row
+        if not sel.any():
+            continue
+        out[pol.id] = {"segments": int(sel.sum()), "score": float(score[sel].mean()),
+                       **{n: float(p[n][sel].mean()) for n in names}, "kl_share": float(ratio[sel].mean())}
+    return out
+
+
+def format_score(x: float | None) -> str:
+    """A score for a table cell: 3 decimals up to 10⁴, else 3 significant digits (−8.64e+05)."""
+    if x is None or not np.isfinite(x):
+        return "—"
+    return f"{x:.3f}" if abs(x) < 1e4 else f"{x:.3g}"
+
+
+def kl_share_table(share: dict[str, dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """Columns and rows of the "policy-regret parts" table of ``pplkit label`` and ``pplkit info``."""
+    columns = ["policy", "advantage", "entropy", "KL", "KL tail", "KL %"]
+    rows = [[pid, *(format_score(v[n]) for n in ("advantage", "entropy", "kl", "kl_tail")), f"{100 * v['kl_share']:.1f}%"]
+            for pid, v in share.items()]
+    return columns, rows
+
+
 def flip_summary(labels: Labels) -> dict[str, Any] | None:
     """Mean flip probability and the share of pairs above 0.05 / 0.25 (``None`` without one)."""
     flip = labels.flip_probability
@@ -96,6 +145,8 @@ def analyze_labels(labels: Labels) -> dict[str, Any]:
         "agreement": score_agreement(labels),
         "flip_probability": flip_summary(labels),
         "policy_labels": None if labels.policy_labels is None else labels.policy_labels.mode,
+        "kl_share": kl_share(labels),
+        "kl_log_std_min": labels.provenance.get("scores", {}).get("kl_log_std_min"),
     }
 
 
@@ -112,8 +163,75 @@ def _safe(name: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
 
 
+def score_axis(values: np.ndarray, groups: list[np.ndarray] | None = None) -> dict[str, Any]:
+    """The x axis a score's histograms get: ``{"scale": "linear"}``, or for a heavy-tailed score
+    ``{"scale": "symlog", "linthresh": c, "tail_ratio": r}``.
+
+    Heavy-tailed: r = max |x − median| / IQR > :data:`HEAVY_TAIL_RATIO` (IQR 0: the 5–95 %
+    range instead; both 0: linear), or max |x| > :data:`HEAVY_DECADES_RATIO` × median |x| (a
+    score spread over decades, whose IQR is itself huge). On a linear axis such a score is
+    one bar per panel (the demo's policy-regret: oracle segments near 0.3, weaker policies'
+    down to −2·10⁷). The
+    symlog axis is linear within ±c and logarithmic beyond, c = the smallest positive IQR of
+    the ``groups`` (the behaviour policies' panels; else of all values), so the tightest panel
+    still spreads over the linear part.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.size < 2:
+        return {"scale": "linear"}
+    q05, q25, q50, q75, q95 = np.quantile(v, QUANTILES)
+    spread = q75 - q25 if q75 > q25 else q95 - q05
+    dev = float(np.max(np.abs(v - q50)))
+    size = np.abs(v)
+    decades = float(size.max()) > HEAVY_DECADES_RATIO * float(np.median(size))
+    if spread <= 0 or (dev <= HEAVY_TAIL_RATIO * spread and not decades):
+        return {"scale": "linear"}
+    iqrs = [float(np.subtract(*np.quantile(g, (0.75, 0.25)))) for g in (groups or []) if len(g) > 1]
+    iqrs = [x for x in iqrs if x > 0] or [float(spread)]
+    c = max(min(iqrs), dev * 1e-12)
+    return {"scale": "symlog", "linthresh": float(c), "tail_ratio": dev / float(spread)}
+
+
+def axis_label(name: str, axis: dict[str, Any]) -> str:
+    """The x label of a score's panels; it says when the axis is not linear."""
+    if axis["scale"] == "symlog":
+        return f"{name} score (symlog axis: linear within ±{axis['linthresh']:.3g}, log beyond)"
+    return f"{name} score"
+
+
+def _edges(values: np.ndarray, bins: int, axis: dict[str, Any]) -> np.ndarray | int:
+    """Histogram bin edges: uniform on the axis (in symlog units on a symlog axis)."""
+    if not values.size:
+        return bins
+    if axis["scale"] != "symlog":
+        return np.histogram_bin_edges(values, bins=bins)
+    from matplotlib.scale import SymmetricalLogTransform
+
+    t = SymmetricalLogTransform(10, axis["linthresh"], 1.0)
+    lo, hi = t.transform(np.array([[values.min()], [values.max()]]))[:, 0]
+    edges = t.inverted().transform(np.linspace(lo, hi, bins + 1)[:, None])[:, 0]
+    edges[0], edges[-1] = values.min(), values.max()  # exactly the data's range
+    return edges
+
+
+def _symlog_ticks(values: np.ndarray, c: float) -> list[float]:
+    """0 and ±10^k outside the linear part ±c, at most about four decades a side (labels that do not collide)."""
+    ticks = [0.0]
+    k0 = int(np.ceil(np.log10(c)))
+    for sign, far in ((-1.0, -float(values.min())), (1.0, float(values.max()))):
+        if far < 10.0**k0:
+            continue
+        k1 = int(np.floor(np.log10(far)))
+        step = max(1, -(-(k1 - k0 + 1) // 4))
+        ticks += [sign * 10.0**k for k in range(k1, k0 - 1, -step)]
+    return sorted(ticks)
+
+
 def plot_labels(labels: Labels, out_dir: Path | str, bins: int = 40) -> list[Path]:
-    """Write ``scores_<model>.png`` (a histogram panel per behaviour policy) and ``agreement.png``."""
+    """Write ``scores_<model>.png`` (a histogram panel per behaviour policy) and ``agreement.png``.
+
+    A heavy-tailed score gets a symlog x axis (:func:`score_axis`), and its axis label says so.
+    """
     from matplotlib.figure import Figure
 
     from pplkit.errors import PplkitError
@@ -130,7 +248,8 @@ def plot_labels(labels: Labels, out_dir: Path | str, bins: int = 40) -> list[Pat
     rows = [r for r in range(len(labels.policies)) if np.any(policy == r)]
     for name, values in sorted(labels.scores.items()):
         values = np.asarray(values, dtype=np.float64)
-        edges = np.histogram_bin_edges(values, bins=bins) if values.size else bins
+        axis = score_axis(values, [values[policy == row] for row in rows])
+        edges = _edges(values, bins, axis)
         fig = Figure(figsize=(4.2 * max(len(rows), 1), 3.2), layout="constrained")
         axes = fig.subplots(1, max(len(rows), 1), sharex=True, squeeze=False)[0]
         for ax, row in zip(axes, rows):
@@ -138,7 +257,10 @@ def plot_labels(labels: Labels, out_dir: Path | str, bins: int = 40) -> list[Pat
             ax.hist(v, bins=edges, color="C0")
             ax.axvline(float(v.mean()), color="C3", lw=1)
             ax.set_title(f"{labels.policies[row].id}\n{len(v)} segments, mean {v.mean():.3g}", fontsize=9)
-            ax.set_xlabel(f"{name} score")
+            if axis["scale"] == "symlog":
+                ax.set_xscale("symlog", linthresh=axis["linthresh"])
+                ax.set_xticks(_symlog_ticks(values, axis["linthresh"]))
+            ax.set_xlabel(axis_label(name, axis), fontsize=8 if axis["scale"] == "symlog" else None)
         axes[0].set_ylabel("segments")
         fig.suptitle(f"{name} per behaviour policy" + (" (label score)" if name == labels.label_score else ""), fontsize=10)
         written.append(_save(fig, out_dir / f"scores_{_safe(name)}.png"))

@@ -8,7 +8,11 @@ is the mean of the twin critics (``q_reduce="mean"``) or their minimum (``"min"`
 * KL(β(·|s) ‖ π*(·|s)) per behaviour kind (:func:`evaluate_kl`): closed form for ``sac``
   (KL is invariant under the shared tanh, so it is the pre-tanh Gaussians' KL), a seeded
   Monte-Carlo estimate for ``gaussian-noise`` (censored Gaussian), ``scripted`` and
-  ``random``; ``deterministic`` has no density and is refused.
+  ``random``; ``deterministic`` has no density and is refused. An optional floor on the
+  log-std inside the KL (``kl_log_std_min``: both Gaussians of the closed form, π*'s density
+  in the Monte-Carlo forms; never Q, V or the sampled actions) is applied in the same pass
+  that also gives the KL without it (:func:`evaluate_kl_pair`), so the label stage can say
+  what the floor changed.
 
 Per-step quantities depend on the step, not the segment: they are computed once per distinct
 step that segments need, batched through torch under ``inference_mode``. The state's half of
@@ -63,6 +67,8 @@ class CriticConfig:
         truncation_tail: ``bootstrap`` or ``zero``, the KL after a truncated episode's end
             (:mod:`pplkit.label.truncation`; policy-regret only).
         tail_window: W of ``bootstrap`` in steps; ``None`` = round(1/(1 − γ)).
+        kl_log_std_min: floor on the log-std of π* and β inside KL(β ‖ π*) only (``None``: no
+            floor; docs/LABELS.md, "Bounding the log-std in the KL").
     """
 
     gamma: float = 0.99
@@ -73,6 +79,7 @@ class CriticConfig:
     seed: int = 0
     truncation_tail: str = DEFAULT_TAIL
     tail_window: int | None = None
+    kl_log_std_min: float | None = None
 
     def check(self) -> None:
         """Raise :class:`PplkitError` for a setting out of range."""
@@ -90,6 +97,22 @@ class CriticConfig:
             raise PplkitError(f"--batch-size {self.batch_size} is below 1", "pass e.g. 65536 (state, action) pairs")
         if self.seed < 0:
             raise PplkitError(f"--seed {self.seed} is negative", "pass a seed ≥ 0")
+        check_kl_log_std_min(self.kl_log_std_min)
+
+
+# SB3's actor clamps its log-std to [LOG_STD_MIN, LOG_STD_MAX] = [−20, 2]: a floor at or below
+# −20 changes no SB3 policy, one above 2 would replace every log-std.
+KL_LOG_STD_RANGE = (-20.0, 2.0)
+
+
+def check_kl_log_std_min(bound: float | None) -> None:
+    """Raise :class:`PplkitError` unless ``bound`` is ``None`` or a number in [−20, 2]."""
+    if bound is None:
+        return
+    lo, hi = KL_LOG_STD_RANGE
+    if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not math.isfinite(bound) or not lo <= bound <= hi:
+        raise PplkitError(f"--kl-log-std-min {bound!r} is outside [{lo:g}, {hi:g}]",
+                          "pass a log-std such as -5 (CPL's actor bound), or none for no floor")
 
 
 @dataclasses.dataclass
@@ -101,6 +124,7 @@ class PassStats:
     kl_states: int = 0
     critic_seconds: float = 0.0
     kl_seconds: float = 0.0
+    kl_clamped_states: int = 0
 
 
 @dataclasses.dataclass
@@ -108,7 +132,9 @@ class StepEstimates:
     """Per-step oracle quantities, (T,) float64; 0 where ``has_value`` / ``has_kl`` is false.
 
     ``q`` = Q(s_t, a_t) of the recorded action; ``v``/``v_var`` = V(s_t) and the variance of
-    that N-sample mean; ``v_soft``/``v_soft_var`` likewise for V_soft; ``kl`` = KL(β ‖ π*)(s_t).
+    that N-sample mean; ``v_soft``/``v_soft_var`` likewise for V_soft; ``kl`` = KL(β ‖ π*)(s_t)
+    with the config's log-std floor; ``kl_unbounded`` the same KL without it and
+    ``kl_clamped (T,) bool`` the steps where the floor changed a log-std (``None`` without a floor).
     """
 
     q: np.ndarray
@@ -120,6 +146,8 @@ class StepEstimates:
     has_value: np.ndarray
     has_kl: np.ndarray
     stats: PassStats
+    kl_unbounded: np.ndarray | None = None
+    kl_clamped: np.ndarray | None = None
 
 
 def value_batch_states(config: CriticConfig) -> int:
@@ -311,15 +339,41 @@ def evaluate_kl(
     ``sac``: :func:`gaussian_kl` of the stored pre-tanh params vs the oracle's. ``gaussian-noise``
     (and ``scripted``, the same censored Gaussian around the expert) and ``random``: the seeded
     estimates of the module doc. ``deterministic``: PplkitError. ``noise_keys (T,)``: the ids
-    that key each row's Monte-Carlo draws (default the row).
+    that key each row's Monte-Carlo draws (default the row). With ``config.kl_log_std_min`` the
+    log-stds inside the KL are floored there (:func:`evaluate_kl_pair`).
+    """
+    return evaluate_kl_pair(model, rollouts, steps, config, noise, noise_keys)[0]
+
+
+def _floor(log_std: Any, bound: float | None) -> Any:
+    """``log_std`` with values below ``bound`` raised to it (float32 bound; the same object without one)."""
+    if bound is None:
+        return log_std
+    if isinstance(log_std, torch.Tensor):
+        return log_std.clamp(min=float(np.float32(bound)))
+    return np.maximum(log_std, np.float32(bound))
+
+
+def evaluate_kl_pair(
+    model: Any, rollouts: Any, steps: np.ndarray, config: CriticConfig, noise: StepNoise | None = None,
+    noise_keys: np.ndarray | None = None,
+) -> np.ndarray:
+    """(3, n) float64 at ``steps``: the KL with the log-std floor, the KL without it, and 1 where the
+    floor changed a log-std of the step (0 elsewhere); one pass, the same draws for both KLs.
+
+    The floor ``b = config.kl_log_std_min`` acts inside the KL only: ``sac`` — the closed form of
+    N(μ_β, max(σ_β, e^b)²) against N(μ*, max(σ*, e^b)²); Monte-Carlo kinds — π*'s log-density
+    with max(log σ*, b) (β's σ_n and the samples a_j are as they are). Without a floor, or at a
+    step no log-std reaches, both rows hold the same floats (the unfloored ones, bit for bit).
     """
     steps = np.asarray(steps, dtype=np.int64)
+    bound = config.kl_log_std_min
     kinds = np.array([p.kind for p in rollouts.policies], dtype=object)
     act_dim = rollouts.actions.shape[1]
     M = config.kl_samples
     normal = noise or StepNoise(config.seed, STREAM_KL, M, act_dim, "normal", keys=noise_keys)
     uniform = StepNoise(config.seed, STREAM_KL + 100, M, act_dim, "uniform", keys=noise_keys)
-    out = np.zeros(len(steps), dtype=np.float64)
+    out = np.zeros((3, len(steps)), dtype=np.float64)
     per_batch = kl_batch_states(config)
     step_policy = np.asarray(rollouts.policy, dtype=np.int64)
     with torch.inference_mode():
@@ -333,8 +387,14 @@ def evaluate_kl(
                 kind = kinds[row]
                 rows = idx[sel]
                 m, ls = mean[sel], log_std[sel]
+                ls_f = _floor(ls, bound)
+                clamped = np.zeros(len(sel), dtype=bool) if bound is None else (ls.numpy() < np.float32(bound)).any(axis=1)
                 if kind == "sac":
-                    out[lo + sel] = gaussian_kl(rollouts.dist_mean[rows], rollouts.dist_log_std[rows], m.numpy(), ls.numpy())
+                    beta_mean, beta_ls = rollouts.dist_mean[rows], rollouts.dist_log_std[rows]
+                    if bound is not None:
+                        clamped |= (np.asarray(beta_ls) < np.float32(bound)).any(axis=1)
+                    free = gaussian_kl(beta_mean, beta_ls, m.numpy(), ls.numpy())
+                    floored = free if not clamped.any() else gaussian_kl(beta_mean, _floor(beta_ls, bound), m.numpy(), ls_f.numpy())
                 elif kind in ("gaussian-noise", "scripted"):  # censored Gaussians around the stored centre
                     centre = torch.from_numpy(np.ascontiguousarray(rollouts.dist_mean[rows], dtype=np.float32))
                     p = rollouts.policies[row]
@@ -345,14 +405,20 @@ def evaluate_kl(
                         centre[:, None, :].expand(n_rows, M, act_dim).reshape(-1, act_dim).numpy(), sigma,
                         a.reshape(-1, act_dim).numpy(),
                     ).reshape(n_rows, M)
-                    out[lo + sel] = (log_beta - _oracle_log_prob_flat(m, ls, a).numpy()).mean(axis=1)
+                    free = (log_beta - _oracle_log_prob_flat(m, ls, a).numpy()).mean(axis=1)
+                    floored = free if not clamped.any() else (log_beta - _oracle_log_prob_flat(m, ls_f, a).numpy()).mean(axis=1)
                 elif kind == "random":
                     a = 2.0 * uniform.draw(rows) - 1.0
                     log_beta = uniform_log_prob(act_dim)
-                    out[lo + sel] = (log_beta - _oracle_log_prob_flat(m, ls, a).numpy()).mean(axis=1)
+                    free = (log_beta - _oracle_log_prob_flat(m, ls, a).numpy()).mean(axis=1)
+                    floored = free if not clamped.any() else (log_beta - _oracle_log_prob_flat(m, ls_f, a).numpy()).mean(axis=1)
                 else:
                     raise PplkitError(
                         f"policy-regret needs KL(β ‖ π*), but policy {rollouts.policies[row].id!r} is {kind} (no density)",
                         "label its segments with --score advantage, or leave it out with --policy-shares",
                     )
+                # a step the floor did not touch keeps the unfloored float (the batch's other steps may differ)
+                out[0, lo + sel] = np.where(clamped, floored, free)
+                out[1, lo + sel] = free
+                out[2, lo + sel] = clamped
     return out

@@ -20,7 +20,7 @@ from pplkit.label.critic import (
     PassStats,
     ProgressFn,
     StepEstimates,
-    evaluate_kl,
+    evaluate_kl_pair,
     evaluate_values,
     kl_batch_states,
     value_batch_states,
@@ -65,10 +65,16 @@ def estimate_steps(
     if kl_steps is not None and kl_steps.any():
         rows = np.nonzero(kl_steps)[0]
         t0 = time.perf_counter()
-        est.kl[rows] = (evaluate_kl(model, rollouts, rows, config, noise_keys=noise_keys) if executor is None
-                        else _kl_on(executor, shared, rows, config))
+        pair = (evaluate_kl_pair(model, rollouts, rows, config, noise_keys=noise_keys) if executor is None
+                else _kl_on(executor, shared, rows, config))
+        est.kl[rows] = pair[0]
         est.has_kl[rows] = True
         est.stats.kl_states = len(rows)
+        if config.kl_log_std_min is not None:
+            est.kl_unbounded, est.kl_clamped = zeros(), np.zeros(T, bool)
+            est.kl_unbounded[rows] = pair[1]
+            est.kl_clamped[rows] = pair[2] > 0
+            est.stats.kl_clamped_states = int(np.count_nonzero(pair[2]))
         est.stats.kl_seconds = time.perf_counter() - t0
     return est
 
@@ -96,9 +102,9 @@ def values_unit(threads: int, model: Any, alpha: float, rollouts: Any, unit_acti
 
 
 def kl_unit(threads: int, model: Any, rollouts: Any, steps: np.ndarray, config: CriticConfig) -> np.ndarray:
-    """:func:`evaluate_kl` at ``steps``, (n,), on ``threads`` torch threads (one unit)."""
+    """:func:`evaluate_kl_pair` at ``steps``, (3, n), on ``threads`` torch threads (one unit)."""
     with compute_threads(threads):
-        return evaluate_kl(model, rollouts, steps, config)
+        return evaluate_kl_pair(model, rollouts, steps, config)
 
 
 def _values_on(executor: Executor, shared: tuple[Any, Any], alpha: float, unit_actions: np.ndarray, rows: np.ndarray,
@@ -129,9 +135,9 @@ def _values_on(executor: Executor, shared: tuple[Any, Any], alpha: float, unit_a
 
 
 def _kl_on(executor: Executor, shared: tuple[Any, Any], rows: np.ndarray, config: CriticConfig) -> np.ndarray:
-    """The KL pass at ``rows`` as units of ``executor``: the numbers of :func:`evaluate_kl`."""
+    """The KL pass at ``rows`` as units of ``executor``: (3, n), the numbers of :func:`evaluate_kl_pair`."""
     threads = torch.get_num_threads()
     chunks = critic_chunks(len(rows), kl_batch_states(config), unit_count(executor))
     units = [Unit(f"critic KL of steps {lo}-{hi - 1} of {len(rows)}", kl_unit, (threads, *shared, rows[lo:hi], config),
                   cpus=threads) for lo, hi in chunks]
-    return np.concatenate(executor.run(units)) if units else np.zeros(0, dtype=np.float64)
+    return np.concatenate(executor.run(units), axis=1) if units else np.zeros((3, 0), dtype=np.float64)

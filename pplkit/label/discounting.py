@@ -162,6 +162,15 @@ def future_kl(kl: np.ndarray, layout: EpisodeLayout, gamma: float, tail: np.ndar
     last = t + 1 >= end_of
     K = np.where(last, 0.0, gamma * nxt)
     if tail is not None:
-        C = np.repeat(np.asarray(tail, dtype=np.float64), layout.length)
-        K = K + np.power(float(gamma), (end_of - t).astype(np.float64)) * C
+        K = K + tail_kl(layout, gamma, tail)
     return K
+
+
+def tail_kl(layout: EpisodeLayout, gamma: float, tail: np.ndarray) -> np.ndarray:
+    """γ^(T−t) C per step, (T,) float64: the part of K_t after the episode's last recorded step.
+
+    ``tail (E,)`` is C per episode; :func:`future_kl` with ``tail`` is ``future_kl(kl) + tail_kl``.
+    """
+    t = np.arange(layout.n_steps)
+    C = np.repeat(np.asarray(tail, dtype=np.float64), layout.length)
+    return np.power(float(gamma), (layout.end_of - t).astype(np.float64)) * C

@@ -13,8 +13,9 @@ Seeds: one ``seed``; each random use has its own stream ``SeedSequence([seed, st
 label draws (Bernoulli, mistakes), 6 the policy-label noise (per noise page of steps).
 
 Files carry the root attribute ``label_definitions`` (:data:`pplkit.storage.labels.LABEL_DEFINITIONS`):
-2 for the definitions written here; files without it (1) were made with a zero truncation
-tail, per-(segment, step) policy-label noise and ``temperature`` meaning B-Pref's β.
+3 for the definitions written here (policy-regret's KL with the log-std floor
+``kl_log_std_min``, default −5); 2 had no floor; files without it (1) were made with a zero
+truncation tail, per-(segment, step) policy-label noise and ``temperature`` meaning B-Pref's β.
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ import numpy as np
 from pplkit._version import __version__
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor
-from pplkit.label.critic import CriticConfig, PassStats, ProgressFn, check_gamma
+from pplkit.label.critic import KL_LOG_STD_RANGE, CriticConfig, PassStats, ProgressFn, check_gamma, check_kl_log_std_min
 from pplkit.label.discounting import WindowWeights
+from pplkit.label.kl_bound import DEFAULT_KL_LOG_STD_MIN, bound_report, parse_kl_log_std_min
 from pplkit.label.preferences import (
     STREAM_POLICY_LABEL_NOISE,
     PairLabels,
@@ -131,6 +133,10 @@ class LabelConfig:
         DEFAULT_TAIL, help="policy-regret's KL after a time limit: bootstrap (mean KL of the episode's last steps / "
                            "(1 − γ)) or zero (dropped).")
     tail_window: int | None = option(None, help="Steps the bootstrap tail averages (default round(1/(1 − γ))).")
+    kl_log_std_min: float | None = option(
+        DEFAULT_KL_LOG_STD_MIN, parse=parse_kl_log_std_min, low=KL_LOG_STD_RANGE[0], high=KL_LOG_STD_RANGE[1],
+        help="policy-regret: floor on the log-std of π* and β inside the KL only (not Q, V or sampling); "
+             "none for no floor (CPL's actor bound is -5, SB3's -20).")
 
     @property
     def score_names(self) -> tuple[str, ...]:
@@ -162,6 +168,7 @@ class LabelConfig:
             gamma=self.gamma, value_samples=self.value_samples, q_reduce=self.q_reduce,
             kl_samples=self.kl_samples if self.kl_samples is not None else self.value_samples,
             batch_size=self.batch_size, seed=self.seed, truncation_tail=self.truncation_tail, tail_window=self.tail_window,
+            kl_log_std_min=self.kl_log_std_min,
         )
 
     def teacher(self) -> TeacherConfig:
@@ -182,6 +189,7 @@ class LabelConfig:
         else:
             check_gamma(self.gamma)
         check_tail(self.truncation_tail, self.tail_window, self.gamma, used="policy-regret" in self.score_names)
+        check_kl_log_std_min(self.kl_log_std_min)
         if self.seed < 0:
             raise PplkitError(f"--seed {self.seed} is negative", "pass a seed ≥ 0")
         if self.pairing not in PAIRINGS:
@@ -271,7 +279,9 @@ class LabelledPairs:
     pairs; ``flip (M,)`` their flip probabilities (``None`` without Monte-Carlo noise);
     ``variance (M,)`` Var(S_a − S_b) of the label score's Monte-Carlo noise (the flip
     probabilities' input; ``None`` without it); ``policy_labels`` per segment (``None`` unless
-    asked); ``stats`` the critic pass.
+    asked); ``stats`` the critic pass; ``parts`` the score parts ``<model>.<part> (K,)``
+    (policy-regret's); ``kl_bound`` what the KL's log-std floor changed
+    (:func:`pplkit.label.kl_bound.bound_report`).
     """
 
     results: dict[str, SegmentScores]
@@ -286,6 +296,8 @@ class LabelledPairs:
     policy_labels: PolicyLabels | None
     stats: PassStats
     myopic_weights: WindowWeights | None = None
+    parts: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    kl_bound: dict[str, Any] | None = None
 
 
 def label_segments(
@@ -340,8 +352,11 @@ def label_segments(
     variance = chosen.difference_variance(a, b, myopic_weights) if len(a) else None
     if variance is not None:
         flip = flip_probability(teacher_scores[a] - teacher_scores[b], variance)
+    parts = {f"{n}.{p}": v for n, r in results.items() for p, v in (r.parts or {}).items()}
+    kl_bound = bound_report(config.kl_log_std_min, results, label_score, pair_a, pair_b, labelled, teacher,
+                            _rng(config.seed, STREAM_LABELS), stats, myopic_weights)
     return LabelledPairs(results, scores, stderr, teacher_scores, labelled, a, b, flip, variance, policy_labels, stats,
-                         myopic_weights)
+                         myopic_weights, parts, kl_bound)
 
 
 def build_labels(
@@ -383,6 +398,7 @@ def build_labels(
         },
         "oracle": None if (oracle is None or not uses_oracle) else {
             "id": str(oracle.id), "sha256": str(oracle.sha256), "path": str(oracle.path), "alpha": float(oracle.alpha),
+            "refit": getattr(oracle, "refit", None),  # pplkit oracle refit's record (parent, steps, TD errors), else None
         },
         "config": config.to_dict(),
         "segments": {
@@ -397,6 +413,7 @@ def build_labels(
             "stderr": sorted(stderr),
             "truncation_tail": {**describe_tail(config.truncation_tail, config.tail_window, config.gamma),
                                 "applies_to": "policy-regret", "used": "policy-regret" in names},
+            "kl_log_std_min": done.kl_bound, "score_parts": sorted(done.parts),
         },
         "label": {**teacher.to_dict(), "candidate_pairs": int(len(pair_a)), "skipped_pairs": int(len(pair_a) - len(a)),
                   "flip_probability": flip is not None, "bradley_terry": _bradley_terry(teacher, labelled.temperature)},
@@ -419,7 +436,7 @@ def build_labels(
         scores=scores, pair_a=a, pair_b=b, score_a=s[a], score_b=s[b],
         probability=labelled.probability, label=labelled.label, policies=list(rollouts.policies),
         label_score=label_score, length=segments.length, provenance=provenance, scores_stderr=stderr,
-        flip_probability=flip, policy_labels=policy_labels,
+        score_parts=done.parts, flip_probability=flip, policy_labels=policy_labels,
     )
     labels.attrs["critic_pass"] = dataclasses.asdict(stats) if isinstance(stats, PassStats) else {}
     return labels

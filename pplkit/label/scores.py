@@ -51,6 +51,12 @@ Q(s, a) is the mean of the twin critics (``q_reduce="mean"``) or their minimum (
   steps (W = round(1/(1−γ)) unless set); ``zero`` drops it (C = 0), which under-estimates the
   penalty by α γ^(T−t) C, most for segments ending at the time limit.
 
+  Parts (:data:`POLICY_REGRET_PARTS`, ``SegmentScores.parts``): S = Σγ^k[Q − V] − αΣγ^k Ĥ
+  − αΣγ^k K^rec − αΣγ^k γ^(T−t) C (advantage, entropy, recorded-future KL, tail), each its own
+  window sum, adding up to S to float rounding. With a log-std floor in the KL
+  (``CriticConfig.kl_log_std_min``, :mod:`pplkit.label.kl_bound`) ``SegmentScores.unbounded``
+  holds the score without it, from the same pass.
+
 Per-step quantities (Q, V, V_soft, KL) depend on the step, not the segment: they are computed
 once per distinct recorded step that segments need, batched through torch under
 ``inference_mode``, and segment scores come from discounted suffix sums (O(T)), so
@@ -85,20 +91,31 @@ from pplkit.errors import PplkitError
 from pplkit.executor import Executor
 from pplkit.label.critic import CriticConfig, PassStats, ProgressFn, StepEstimates
 from pplkit.label.critic_pass import estimate_steps
-from pplkit.label.discounting import EpisodeLayout, WindowWeights, future_kl, window_sums
+from pplkit.label.discounting import EpisodeLayout, WindowWeights, future_kl, tail_kl, window_sums
 from pplkit.label.segments import Segments, covered_steps
 from pplkit.label.truncation import DEFAULT_TAIL, check_tail, tail_rows, tail_values, window_of
+
+# The parts of a policy-regret score, in the order they add up (``score_parts/policy-regret.<part>``):
+# Σγ^k [Q − V], −α Σγ^k Ĥ, −α Σγ^k K^rec (recorded future), −α Σγ^k γ^(T−t) C (truncation tail).
+POLICY_REGRET_PARTS = ("advantage", "entropy", "kl", "kl_tail")
 
 
 @dataclasses.dataclass
 class SegmentScores:
-    """Scores of K segments under one model: ``values (K,)`` and ``stderr (K,)`` (or ``None``)."""
+    """Scores of K segments under one model: ``values (K,)`` and ``stderr (K,)`` (or ``None``).
+
+    ``parts``: the score's additive parts by name, (K,) each, summing to ``values`` to float
+    rounding (``None`` for models not split); ``unbounded``: policy-regret without the KL's
+    log-std floor (``None`` without a floor).
+    """
 
     name: str
     values: np.ndarray
     stderr: np.ndarray | None
     segments: Segments
     layout: EpisodeLayout
+    parts: dict[str, np.ndarray] | None = dataclasses.field(default=None, kw_only=True)
+    unbounded: SegmentScores | None = dataclasses.field(default=None, kw_only=True)
 
     def difference_variance(self, a: np.ndarray, b: np.ndarray, weights: WindowWeights | None = None) -> np.ndarray | None:
         """Var(S_a − S_b) of each pair under the Monte-Carlo noise, (M,); ``None`` if no noise model."""
@@ -305,16 +322,44 @@ class PolicyRegretScore(ScoreModel):
         assert est is not None
         self._check_covered(est.has_value, ctx.segments.step_rows(), "Q/V_soft")
         kl = np.where(est.has_kl, est.kl, 0.0)
-        tail = None
-        if ctx.truncation_tail != "zero":
-            open_end = _open_end(ctx)
-            window = window_of(ctx.truncation_tail, ctx.tail_window, ctx.gamma)
-            needed = self.kl_steps(ctx.segments, ctx.layout, open_end, window)
-            self._check_covered(est.has_kl, np.nonzero(needed)[0], "KL")
-            tail = tail_values(kl, ctx.layout.offset, ctx.layout.length, open_end, ctx.gamma, ctx.truncation_tail, window)
+        tail = self._tail(ctx, kl)
         K = future_kl(kl, ctx.layout, ctx.gamma, tail)
         terms = est.q - est.v_soft - ctx.alpha * K
-        return _per_step(ctx, self.name, terms, est.v_soft_var)
+        out = _per_step(ctx, self.name, terms, est.v_soft_var)
+        # The parts: advantage term − αĤ − αK, K = K^rec + γ^(T−t) C (docs/LABELS.md).
+        step_parts = {
+            "advantage": est.q - est.v,
+            "entropy": est.v - est.v_soft,
+            "kl": -ctx.alpha * future_kl(kl, ctx.layout, ctx.gamma, None),
+            "kl_tail": -ctx.alpha * (tail_kl(ctx.layout, ctx.gamma, tail) if tail is not None else np.zeros_like(kl)),
+        }
+        out.parts = {n: _window(ctx, step_parts[n]) for n in POLICY_REGRET_PARTS}
+        if est.kl_unbounded is not None:
+            free = np.where(est.has_kl, est.kl_unbounded, 0.0)
+            if est.kl_clamped is not None and not est.kl_clamped.any():
+                out.unbounded = out  # the floor touched no step: the same floats
+            else:
+                K_free = future_kl(free, ctx.layout, ctx.gamma, self._tail(ctx, free))
+                out.unbounded = _per_step(ctx, self.name, est.q - est.v_soft - ctx.alpha * K_free, est.v_soft_var)
+        return out
+
+    def _tail(self, ctx: ScoreContext, kl: np.ndarray) -> np.ndarray | None:
+        """C per episode from the per-step ``kl`` (``None`` for the ``zero`` tail)."""
+        if ctx.truncation_tail == "zero":
+            return None
+        est = ctx.estimates
+        assert est is not None
+        open_end = _open_end(ctx)
+        window = window_of(ctx.truncation_tail, ctx.tail_window, ctx.gamma)
+        needed = self.kl_steps(ctx.segments, ctx.layout, open_end, window)
+        self._check_covered(est.has_kl, np.nonzero(needed)[0], "KL")
+        return tail_values(kl, ctx.layout.offset, ctx.layout.length, open_end, ctx.gamma, ctx.truncation_tail, window)
+
+
+def _window(ctx: ScoreContext, x: np.ndarray) -> np.ndarray:
+    """Σ_k γ^k x_{t0+k} of each segment of ``ctx``, (K,)."""
+    w = WindowWeights.discounted(ctx.gamma)
+    return window_sums(x, ctx.layout, ctx.segments.step_index, ctx.segments.length, w.log_w0, w.log_q)
 
 
 def _open_end(ctx: ScoreContext) -> np.ndarray:

@@ -38,6 +38,9 @@ class Oracle:
         alpha: entropy coefficient α (exp(log_ent_coef) when learned, else the fixed value).
         env: env description from zoo.json (``None`` for a bare zip).
         entry: the zoo entry (``None`` for a bare zip).
+        refit: for the oracle of a zoo made by ``pplkit oracle refit``, the short form of
+            zoo.json's ``refit`` record (:func:`pplkit.oracle.refit.refit_summary`: parent
+            sha256s, rollouts checksums, steps, TD errors before/after); else ``None``.
     """
 
     id: str
@@ -47,6 +50,7 @@ class Oracle:
     alpha: float
     env: EnvDescription | None
     entry: ZooEntry | None = None
+    refit: dict[str, Any] | None = None
 
 
 def _open_zoo(source: Path) -> Zoo | None:
@@ -66,6 +70,16 @@ def load_zoo_model(zoo: Zoo, entry: ZooEntry, verify: bool = True) -> tuple[Path
     path = zoo.checkpoint_path(entry, verify=verify)
     model = load_sac(path, env=zoo.env, architecture=zoo_architecture(zoo), expected_sha256=entry.sha256 if verify else None)
     return path, model
+
+
+def _refit_of(zoo: Zoo, sha256: str) -> dict[str, Any] | None:
+    """The summary of zoo.json's ``refit`` record when the checkpoint ``sha256`` is the one it wrote, else ``None``."""
+    record = zoo.meta.get("refit")
+    if not isinstance(record, dict) or record.get("checkpoint_sha256") != sha256:
+        return None
+    from pplkit.oracle.refit import refit_summary
+
+    return refit_summary(record)
 
 
 def entropy_coefficient(model: Any) -> float:
@@ -98,7 +112,8 @@ def load_oracle(source: str | Path, key: str = "oracle", verify: bool = True, en
         entry = zoo.get(key)
         path, model = load_zoo_model(zoo, entry, verify=verify)
         sha = entry.sha256 if verify else file_sha256(path)
-        return Oracle(id=entry.id, sha256=sha, path=path, model=model, alpha=entropy_coefficient(model), env=zoo.env, entry=entry)
+        return Oracle(id=entry.id, sha256=sha, path=path, model=model, alpha=entropy_coefficient(model), env=zoo.env, entry=entry,
+                      refit=_refit_of(zoo, sha))
     path = source.resolve()
     model = load_sac(path, env=env)
     return Oracle(id=path.stem, sha256=file_sha256(path), path=path, model=model, alpha=entropy_coefficient(model), env=None, entry=None)

@@ -43,6 +43,18 @@ def strip_optimizer(src: Path | str, dst: Path | str, *, env: EnvDescription | N
 
     src, dst = Path(src), Path(dst)
     load_sac(src, env=env, architecture=architecture)  # a loadable SAC checkpoint (not a zip, a bomb, bad weights: refused)
+    write_members(dst, packed_members(src))
+    _check_same_policy(src, dst, env, architecture)
+    return src.stat().st_size, dst.stat().st_size
+
+
+def packed_members(src: Path | str) -> dict[str, bytes]:
+    """The members of the SB3 zip ``src`` in their order, each optimizer state replaced by a fresh, empty one.
+
+    The other members are the zip's bytes, unread; a zip that is no SB3 checkpoint or whose
+    members are too large or too many (zip bomb guard) is refused with :class:`PplkitError`.
+    """
+    src = Path(src)
     with zipfile.ZipFile(src) as zin:
         names = zin.namelist()
         if "policy.pth" not in names or "data" not in names:
@@ -65,13 +77,24 @@ def strip_optimizer(src: Path | str, dst: Path | str, *, env: EnvDescription | N
             buf = io.BytesIO()
             torch.save(empty, buf)
             members[name] = buf.getvalue()
+    return members
+
+
+ZIP_DATE_TIME = (1980, 1, 1, 0, 0, 0)  # every member's timestamp: the same members make the same bytes
+
+
+def write_members(dst: Path | str, members: dict[str, bytes]) -> None:
+    """Write ``members`` (name → bytes, in order) as the zip ``dst``, atomically (deflated, as SB3 writes).
+
+    Every member gets the timestamp :data:`ZIP_DATE_TIME`, so the same members give the same
+    file (and sha256) whenever they are written.
+    """
+    dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     with atomic_output(dst) as tmp:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zout:
-            for name in names:
-                zout.writestr(name, members[name])
-    _check_same_policy(src, dst, env, architecture)
-    return src.stat().st_size, dst.stat().st_size
+            for name, blob in members.items():
+                zout.writestr(zipfile.ZipInfo(name, date_time=ZIP_DATE_TIME), blob, compress_type=zipfile.ZIP_DEFLATED)
 
 
 def _check_same_policy(original: Path, packed: Path, env: EnvDescription | None, architecture: Architecture | None) -> None:

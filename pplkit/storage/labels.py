@@ -22,8 +22,10 @@ POLICY_LABEL_MODES = ("true", "pseudo", "noisy")
 # Root attribute ``label_definitions`` of labels and dataset files: which definitions made the
 # labels (docs/SCHEMA.md). 2: truncation tail of policy-regret per ``scores.truncation_tail``,
 # noisy policy labels drawn once per recorded step, Bradley-Terry τ / β named as such,
-# ``policy_labels`` ``noise_sigma`` NaN unless noisy. A file without it is 1 (older pplkit).
-LABEL_DEFINITIONS = 2
+# ``policy_labels`` ``noise_sigma`` NaN unless noisy. 3: policy-regret's KL floors the log-std of
+# π* and β at ``provenance.scores.kl_log_std_min.min`` (default −5; files of 1 and 2: no floor).
+# A file without it is 1 (older pplkit).
+LABEL_DEFINITIONS = 3
 
 
 @dataclasses.dataclass
@@ -67,6 +69,7 @@ class Labels:
     length: int
     provenance: dict[str, Any]
     scores_stderr: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    score_parts: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     flip_probability: np.ndarray | None = None
     policy_labels: PolicyLabels | None = None
     attrs: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -98,6 +101,7 @@ class Labels:
         }
         arrays.update({f"scores/{k}": v for k, v in self.scores.items()})
         arrays.update({f"scores_stderr/{k}": v for k, v in self.scores_stderr.items()})
+        arrays.update({f"score_parts/{k}": v for k, v in self.score_parts.items()})
         if self.flip_probability is not None:
             arrays["pairs/flip_probability"] = self.flip_probability
         if self.policy_labels is not None:
@@ -185,6 +189,7 @@ class Labels:
             segment_policy=arrays["segments/policy"],
             scores={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("scores/")},
             scores_stderr={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("scores_stderr/")},
+            score_parts={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("score_parts/")},
             pair_a=arrays["pairs/a"],
             pair_b=arrays["pairs/b"],
             score_a=arrays["pairs/score_a"],
@@ -231,12 +236,48 @@ def check_labels(lb: Labels) -> list[str]:
         a, b = np.asarray(lb.pair_a), np.asarray(lb.pair_b)
         if not (np.array_equal(s[a], lb.score_a, equal_nan=True) and np.array_equal(s[b], lb.score_b, equal_nan=True)):
             problems.append(f"pairs/score_a, pairs/score_b: differ from scores/{lb.label_score} of their segments")
+    problems.extend(score_parts_problems(lb.scores, lb.score_parts))
     if lb.policy_labels is not None:
         pl = lb.policy_labels
         if pl.mode not in POLICY_LABEL_MODES:
             problems.append(f"policy_labels: unknown mode {pl.mode!r}")
         if pl.log_prob.shape != (K, lb.length):
             problems.append(f"policy_labels/log_prob: shape {pl.log_prob.shape}, expected ({K}, {lb.length})")
+    return problems
+
+
+def split_part_name(name: str) -> tuple[str, str]:
+    """``"policy-regret.kl"`` → ``("policy-regret", "kl")``: a ``score_parts/*`` name is ``<model>.<part>``."""
+    model, _, part = name.rpartition(".")
+    return model, part
+
+
+def score_parts_problems(scores: dict[str, np.ndarray], parts: dict[str, np.ndarray]) -> list[str]:
+    """``score_parts/<model>.<part>`` name a stored score, and each model's parts add up to its score.
+
+    The sum is checked to float rounding: |Σ parts − S| ≤ 1e-9 (Σ |parts| + |S|) + 1e-12 per segment
+    (the parts can be 10⁷ times the score they add up to, so the rounding scales with them).
+    """
+    problems: list[str] = []
+    by_model: dict[str, list[str]] = {}
+    for name in sorted(parts):
+        model, part = split_part_name(name)
+        if not model or not part:
+            problems.append(f"score_parts/{name}: not named <score model>.<part>")
+        elif model not in scores:
+            problems.append(f"score_parts/{name}: there is no scores/{model} array")
+        elif np.shape(parts[name]) != np.shape(scores[model]):
+            problems.append(f"score_parts/{name}: shape {np.shape(parts[name])}, scores/{model} has {np.shape(scores[model])}")
+        else:
+            by_model.setdefault(model, []).append(name)
+    for model, names in by_model.items():
+        stack = np.stack([np.asarray(parts[n], dtype=np.float64) for n in names])
+        s = np.asarray(scores[model], dtype=np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):
+            off = np.abs(stack.sum(axis=0) - s) > 1e-9 * (np.abs(stack).sum(axis=0) + np.abs(s)) + 1e-12
+        if np.any(off):
+            problems.append(f"score_parts/{model}.*: the parts do not add up to scores/{model} at {int(off.sum())} "
+                            f"segment(s) (first {int(np.argmax(off))})")
     return problems
 
 

@@ -132,6 +132,9 @@ ARRAYS: tuple[ArraySpec, ...] = (
     _a("scores/*", "float64", ("K",), "score units", "segment score of one score model (name = model)", LABEL_KINDS),
     _a("scores_stderr/*", "float64", ("K",), "score units",
        "Monte-Carlo standard error of that score (critic-based models)", LABEL_KINDS, required=False),
+    _a("score_parts/*", "float64", ("K",), "score units",
+       "additive part of a segment score, named <model>.<part> (policy-regret.advantage, .entropy, .kl, "
+       ".kl_tail); a model's parts sum to scores/<model>", LABEL_KINDS, required=False),
     # ---- per pair (M rows)
     _a("pairs/a", "int64", ("M",), "index", "first segment of the pair (row of segments/*)", LABEL_KINDS),
     _a("pairs/b", "int64", ("M",), "index", "second segment of the pair (row of segments/*)", LABEL_KINDS),
