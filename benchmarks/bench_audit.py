@@ -6,7 +6,7 @@ picks ``--states`` of their steps, and times in alternating rounds:
 * bare — the same rollouts with no policy: ``--envs`` envs in lockstep restore the same
   states and step exactly the actions the audit took (logged in a first, untimed run), so
   both loops visit the same states and pay the same physics;
-* audit — :func:`pplkit.audit.ground_truth.run_value_job` on the same states: every rollout
+* audit — :func:`pplkit.label.monte_carlo.run_value_job` on the same states: every rollout
   restores its state (``restore_step``), then follows the oracle's actor (numpy, row by row)
   for ``--horizon`` steps, ``--rollouts`` times per state, accumulating both returns.
 
@@ -34,7 +34,7 @@ TASK = "drawer-open-v3"
 
 def logged_actions(job, outputs: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
     """The env actions the audit took, per wave (H, B, act_dim), rebuilt from the actor's logged outputs and the noise."""
-    from pplkit.audit.ground_truth import rollout_noise
+    from pplkit.label.monte_carlo import rollout_noise
 
     tasks = [(r, k) for r in range(len(job.keys)) for k in range(job.rollouts)]
     B = max(1, min(job.envs, len(tasks)))
@@ -53,7 +53,7 @@ def logged_actions(job, outputs: list[tuple[np.ndarray, np.ndarray]]) -> list[np
 
 def bare(job, waves: list[np.ndarray]) -> tuple[float, float, int]:
     """(seconds, CPU seconds, env steps) of the same rollouts with no policy: restore, then step the logged actions."""
-    from pplkit.audit.ground_truth import _envs
+    from pplkit.label.monte_carlo import _envs
     from pplkit.record.sim_state import SimStateSpec, replay_reset, restore_step
 
     spec = SimStateSpec.from_attrs(job.sim_state)
@@ -94,10 +94,9 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from pplkit.audit.config import AuditConfig
-    from pplkit.audit.ground_truth import ActorWeights, run_value_job
-    from pplkit.audit.run import _jobs, _states
     from pplkit.data import oracles_dir
     from pplkit.envs import describe_env
+    from pplkit.label.monte_carlo import ActorWeights, run_value_job, segment_states, value_jobs
     from pplkit.oracle.load import load_oracle
     from pplkit.record.recorder import record_rollouts, scripted_behaviour
     from pplkit.storage.rollouts import read_rollouts
@@ -110,7 +109,7 @@ def main() -> None:
         record_rollouts(desc, scripted_behaviour(desc, sigma=0.3), episodes=2, seed=0, num_envs=2, out=path)
         r = read_rollouts(path)
         starts = np.linspace(0, r.n_steps - 2, args.states).astype(np.int64)
-        states = _states(r, starts, 1)
+        states = segment_states(r, starts, 1)
         actor = ActorWeights.from_model(oracle.model)
 
         class Logging(ActorWeights):
@@ -121,7 +120,7 @@ def main() -> None:
 
         log: list[tuple[np.ndarray, np.ndarray]] = []
         logging_actor = Logging(actor.hidden, actor.mean, actor.log_std, actor.log_std_bounds)
-        jobs = _jobs(r, states, actor, oracle.alpha, 0.99, config)
+        jobs = value_jobs(r, states, actor, oracle.alpha, 0.99, config)
         steps = sum(j.env_steps for j in jobs)
         actions = []  # the actions each job took: the bare loop steps exactly these, from the same states
         for job in jobs:

@@ -43,11 +43,18 @@ def label(
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TimeRemainingColumn(), console=console, transient=True) as bar:
         task = bar.add_task("critic pass (states)", total=None)
+        mc_task = None
 
         def progress(done: int, total: int) -> None:
             bar.update(task, completed=done, total=total)
 
-        result = label_rollouts(rollouts, loaded, out, config, progress=progress)
+        def mc_progress(done: int, total: int) -> None:
+            nonlocal mc_task
+            if mc_task is None:
+                mc_task = bar.add_task("mc-advantage rollouts (env steps)", total=total)
+            bar.update(mc_task, completed=done, total=total)
+
+        result = label_rollouts(rollouts, loaded, out, config, progress=progress, mc_progress=mc_progress)
     _print_result(result, out)
 
 
@@ -64,6 +71,11 @@ def _print_result(labels, out: Path) -> None:  # type: ignore[no-untyped-def]
         rate = stats["critic_pairs"] / max(stats["critic_seconds"], 1e-9)
         head.add_row("critic pass", f"{stats['value_states']} distinct states, {stats['critic_pairs']} (s,a) "
                                     f"in {stats['critic_seconds']:.1f} s ({rate:,.0f}/s)")
+    if stats.get("mc_states"):
+        mc = labels.provenance.get("scores", {}).get("mc_advantage") or {}
+        rate = stats["mc_env_steps"] / max(stats["mc_seconds"], 1e-9)
+        head.add_row("mc-advantage", f"{stats['mc_states']} states × K {mc.get('rollouts')} × H {mc.get('horizon')}: "
+                                     f"{stats['mc_env_steps']:,} env steps in {stats['mc_seconds']:.1f} s ({rate:,.0f}/s)")
     flip = info["flip_probability"]
     if flip is not None:
         head.add_row("flip probability", f"mean {flip['mean']:.3g}, {100 * flip['fraction_above_0.05']:.1f}% of pairs > 0.05")

@@ -199,14 +199,19 @@ class ProcessExecutor(Executor):
                     if on_result is not None:
                         on_result(i, results[i])
         except BaseException:
-            workers = list(getattr(pool, "_processes", {}).values())  # the pool offers no public kill
-            pool.shutdown(wait=False, cancel_futures=True)
-            for p in workers:
-                with contextlib.suppress(Exception):
-                    p.terminate()
+            kill_pool(pool)
             raise
         pool.shutdown(wait=True)
         return results
+
+
+def kill_pool(pool: Any) -> None:
+    """Stop a ``ProcessPoolExecutor`` now: pending work cancelled, its workers terminated (not waited for)."""
+    workers = list(getattr(pool, "_processes", {}).values())  # the pool offers no public kill
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in workers:
+        with contextlib.suppress(Exception):
+            p.terminate()
 
 
 def unit_count(executor: Executor, n_jobs: int = 1) -> int:

@@ -19,8 +19,8 @@ from typer.testing import CliRunner
 
 from pplkit.audit import stats
 from pplkit.audit.config import AuditConfig
-from pplkit.audit.ground_truth import ActorWeights, ValueJob, run_value_job
 from pplkit.cli.app import app
+from pplkit.label.monte_carlo import ActorWeights, ValueJob, run_value_job
 from tests.fixtures_zoo import make_zoo, run_cli
 
 runner = CliRunner()
@@ -312,3 +312,17 @@ def test_rollouts_without_states_and_oracles_of_another_task_are_refused(cheetah
     result = runner.invoke(app, ["audit", str(tmp_path / "l.h5"), "--oracle", str(cheetah / "zoo"), "--pairs", "2",
                                  "--out", str(tmp_path / "o2")])
     _refused(result, "--no-sim-state")
+
+
+@pytest.mark.slow
+def test_the_audit_on_a_local_ray_instance_gives_the_local_values(cheetah, audited, tmp_path):
+    pytest.importorskip("ray")
+    from pplkit.build.ray_executor import local_only_environment
+
+    local_only_environment()
+    result = _audit(cheetah, tmp_path / "ray", "--ray", "local")
+    assert result.exit_code == 0, result.output
+    out, _ = audited
+    np.testing.assert_array_equal(np.load(out / "values.npz")["keys"], np.load(tmp_path / "ray" / "values.npz")["keys"])
+    np.testing.assert_allclose(np.load(out / "values.npz")["v_hard"], np.load(tmp_path / "ray" / "values.npz")["v_hard"],
+                               rtol=1e-6)

@@ -6,7 +6,7 @@ JSON, where SB3's ``SAC.load`` unpickles it (the positive control shows the mark
 appear then). zoo.json carries the hostile zip's own sha256, so the checksum check passes
 and only the loader stands between the payload and the machine. Three vectors:
 
-1. **Checkpoints**: ``pplkit record``, ``label``, ``oracle eval/pack/show``, export's
+1. **Checkpoints**: ``pplkit record``, ``label``, ``oracle eval/pack/refit/show``, export's
    reference episodes and :func:`pplkit.oracle.load.load_oracle` read a hostile zoo with
    the payload ignored (same weights, same recorded actions), never creating the marker; a
    zip that is not a zip, a zip bomb, weights that do not fit the recorded architecture, a
@@ -224,7 +224,7 @@ def test_loader_gives_exactly_what_sb3_gives(clean):
     assert ours.observation_space == theirs.observation_space and ours.action_space == theirs.action_space
 
 
-@pytest.mark.parametrize("command", ["record", "label", "oracle eval", "oracle pack", "oracle show", "export"])
+@pytest.mark.parametrize("command", ["record", "label", "oracle eval", "oracle pack", "oracle refit", "oracle show", "export"])
 def test_commands_read_a_hostile_zoo_and_ignore_the_payload(clean, hostile, tmp_path, command):
     zoo, marker = hostile
     out = tmp_path / "out"
@@ -235,6 +235,8 @@ def test_commands_read_a_hostile_zoo_and_ignore_the_payload(clean, hostile, tmp_
                   "--segment-length", "4", "--value-samples", "4", "--out", out],
         "oracle eval": ["oracle", "eval", zoo, "--episodes", "1", "--max-episode-steps", "5"],
         "oracle pack": ["oracle", "pack", zoo, "--out", out],
+        "oracle refit": ["oracle", "refit", zoo, clean / "rollouts.h5", "--steps", "5", "--online-steps", "8",
+                         "--heldout-episodes", "1", "--out", out],
         "oracle show": ["oracle", "show", zoo],
     }.get(command)
     if command == "export":
@@ -245,8 +247,8 @@ def test_commands_read_a_hostile_zoo_and_ignore_the_payload(clean, hostile, tmp_
     result = invoke(*argv)
     assert result.exit_code == 0, result.output
     assert not marker.exists()
-    if command == "oracle pack":
-        packed = load_oracle(out)  # the packed copy loads too (and still holds the payload, unread)
+    if command in ("oracle pack", "oracle refit"):
+        packed = load_oracle(out)  # the packed (refit) copy loads too (and still holds the payload, unread)
         assert not marker.exists() and packed.id == load_zoo(zoo).oracle.id
     if command == "export":
         with h5py.File(out, "r") as f:

@@ -30,6 +30,7 @@ from pplkit.storage.h5 import open_h5, read_attr
 from pplkit.storage.labels import read_labels
 from tests.fixtures_recipe import recipe_text
 from tests.fixtures_zoo import make_zoo, run_cli
+from tests.test_oracle_cli import assert_user_error
 
 runner = CliRunner()
 SMALL = RefitConfig(steps=300, online_steps=400, heldout_episodes=2, seed=0)
@@ -54,15 +55,6 @@ def made(tmp_path_factory) -> Made:
     return Made(root, root / "zoo", root / "rollouts.h5", root / "zoo2", result.record)
 
 
-def error_lines(result) -> list[str]:
-    return [line for line in result.output.splitlines() if line.startswith("error:")]
-
-
-def assert_user_error(result, fragment: str) -> None:
-    assert result.exit_code == 2, result.output
-    lines = error_lines(result)
-    assert len(lines) == 1 and fragment in lines[0], result.output
-    assert "Traceback" not in result.output
 
 
 def critic_state(model) -> dict[str, torch.Tensor]:
@@ -129,7 +121,7 @@ def test_label_with_the_refit_zoo_records_the_refit_in_provenance(made, tmp_path
     assert refit["parent_zoo_sha256"] == made.record["parent"]["zoo_sha256"] and refit["steps"] == 300
     assert refit["td_error"]["rollouts"]["after"] == made.record["td_error"]["rollouts"]["after"]
     run_cli(["label", str(made.rollouts), "--oracle", str(made.zoo), *label, "--out", str(tmp_path / "l1.h5")])
-    assert read_labels(tmp_path / "l1.h5").provenance["oracle"]["refit"] is None
+    assert "refit" not in read_labels(tmp_path / "l1.h5").provenance["oracle"]
 
 
 def test_cli_refit_of_two_rollouts_files_prints_the_td_table_at_80_columns(made, tmp_path):

@@ -1,7 +1,7 @@
 """Label audits: how right are a dataset's preferences? (docs/LABELS.md, "How right are the labels").
 
 :func:`audit_labels` samples labelled pairs, restores their segments' simulator states, follows
-the oracle policy from them (:mod:`pplkit.audit.ground_truth`) and measures how often each
+the oracle policy from them (:mod:`pplkit.label.monte_carlo`) and measures how often each
 score model's labels agree with the Monte-Carlo ground truth (:mod:`pplkit.audit.stats`).
 
 Entry point: :func:`pplkit.audit.run.audit_labels` (``pplkit audit``).

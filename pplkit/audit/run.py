@@ -7,7 +7,7 @@ over the next state, and the sum telescopes:
 
     G(σ) = Σ_{k<L} γ^k A(s_k, a_k) = Σ_{k<L} γ^k r_k + γ^L V(s_L) − V(s_0),
 
-two Monte-Carlo values per segment (:mod:`pplkit.audit.ground_truth`) and the recorded
+two Monte-Carlo values per segment (:mod:`pplkit.label.monte_carlo`) and the recorded
 rewards. V is the task's value (reward only): G is the regret a teacher who knew π*'s true
 values would use. The soft version G_soft (SAC's entropy-regularised V_soft) is computed from
 the same rollouts; with the KL part of ``policy-regret`` (a function of the actor alone,
@@ -37,9 +37,19 @@ import pandas as pd
 from pplkit._version import __version__
 from pplkit.audit import stats
 from pplkit.audit.config import AuditConfig
-from pplkit.audit.ground_truth import STREAM_PAIRS, UNIT_EXPECTED, ActorWeights, ValueJob, run_value_job
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor, LocalExecutor, ProcessExecutor, Unit
+from pplkit.label.monte_carlo import (
+    STREAM_PAIRS,
+    UNIT_EXPECTED,
+    ActorWeights,
+    States,
+    StateValues,
+    run_value_job,
+    segment_states,
+    state_values,
+    value_jobs,
+)
 from pplkit.storage.atomic import check_output_folder, refuse_output_onto_inputs, replace_via_temp
 from pplkit.storage.views import gather
 
@@ -77,81 +87,6 @@ def _sample_pairs(labels: Any, n: int, seed: int) -> np.ndarray:
                           f"pass --pairs {candidates.size} or fewer")
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), STREAM_PAIRS]))
     return np.sort(rng.choice(candidates, size=n, replace=False))
-
-
-@dataclasses.dataclass(frozen=True)
-class _States:
-    """The states whose values the audit needs, and how each segment reads them."""
-
-    keys: np.ndarray  # (n,) noise key of each distinct state: a step row, or n_steps + episode (after its last step)
-    episode: np.ndarray  # (n,)
-    zero: np.ndarray  # (n,) bool: the state after a termination (value exactly 0, no rollouts)
-    first: np.ndarray  # (K',) index into keys of each segment's s_0
-    last: np.ndarray  # (K',) index into keys of each segment's s_L
-
-
-def _states(r: Any, starts: np.ndarray, L: int) -> _States:
-    """s_0 and s_L of segments starting at step rows ``starts``; s_L after an episode's end is keyed apart."""
-    T = r.n_steps
-    episode = np.asarray(gather(r.episode, starts), np.int64)
-    timestep = np.asarray(gather(r.timestep, starts), np.int64)
-    length = np.asarray(r.episode_length, np.int64)[episode]
-    inside = timestep + L < length
-    end_key = np.where(inside, starts + L, T + episode)
-    keys, inverse = np.unique(np.concatenate([starts, end_key]), return_inverse=True)
-    ep_of_key = np.where(keys < T, np.asarray(gather(r.episode, np.minimum(keys, T - 1)), np.int64), keys - T)
-    terminated = np.asarray(r.episode_terminated, bool)
-    zero = (keys >= T) & terminated[np.clip(ep_of_key, 0, r.n_episodes - 1)]
-    return _States(keys=keys, episode=ep_of_key, zero=zero, first=inverse[:len(starts)], last=inverse[len(starts):])
-
-
-def _jobs(r: Any, states: _States, oracle_actor: ActorWeights, alpha: float, gamma: float,
-          config: AuditConfig, skip: set[int] | None = None) -> list[ValueJob]:
-    """One :class:`ValueJob` per episode holding states to roll out from (keys in ``skip`` are known already)."""
-    T = r.n_steps
-    space = r.action_space
-    low = np.broadcast_to(np.asarray(space.low, np.float32), space.shape).copy()
-    high = np.broadcast_to(np.asarray(space.high, np.float32), space.shape).copy()
-    offset = np.asarray(r.episode_offset, np.int64)
-    length = np.asarray(r.episode_length, np.int64)
-    jobs = []
-    todo = np.flatnonzero(~states.zero & ~np.isin(states.keys, np.array(sorted(skip or ()), np.int64)))
-    for unit, e in enumerate(np.unique(states.episode[todo])):
-        idx = todo[states.episode[todo] == e]
-        keys = states.keys[idx]
-        advance = keys >= T
-        rows = np.where(advance, offset[e] + length[e] - 1, keys)  # after the end: restore the last step, then step it
-        expected = np.zeros((len(rows), r.observations.shape[1]), np.float32)
-        if advance.any():
-            expected[advance] = np.asarray(r.final_observation)[e]
-        jobs.append(ValueJob(
-            unit=unit, env_json=r.env.to_json(), sim_state=dict(r.sim_state_spec), episode_seed=int(r.episode_seed[e]),
-            keys=keys, states=np.asarray(gather(r.sim_state, rows), np.float64),
-            observations=np.asarray(gather(r.observations, rows), np.float32),
-            timesteps=np.asarray(gather(r.timestep, rows), np.int64), advance=advance,
-            actions=np.asarray(gather(r.actions, rows), np.float32), expected=expected, rollouts=config.rollouts,
-            horizon=config.horizon, gamma=gamma, alpha=alpha, seed=config.seed, envs=config.envs, actor=oracle_actor,
-            action_low=low, action_high=high))
-    return jobs
-
-
-def _bootstrap(oracle: Any, final_obs: np.ndarray, discount: np.ndarray, gamma: float,
-               config: AuditConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The critic's V and V_soft at the rollouts' last states (0 where a rollout terminated): two (R, K) arrays."""
-    from pplkit.label.critic import CriticConfig, evaluate_values
-
-    R, K, D = final_obs.shape
-    flat = final_obs.reshape(R * K, D)
-    need = np.flatnonzero(discount.reshape(-1) > 0)
-    v = np.zeros(R * K)
-    v_soft = np.zeros(R * K)
-    if need.size:
-        act_dim = int(oracle.model.action_space.shape[0])
-        cfg = CriticConfig(gamma=gamma, value_samples=config.bootstrap_samples, seed=config.seed)
-        _q, vv, _vv, vs, _vs = evaluate_values(oracle.model, oracle.alpha, flat, np.zeros((len(flat), act_dim), np.float32),
-                                               need, cfg, noise_keys=np.arange(len(flat), dtype=np.int64))
-        v[need], v_soft[need] = vv, vs
-    return v.reshape(R, K), v_soft.reshape(R, K)
 
 
 def _entropy_sums(oracle: Any, r: Any, starts: np.ndarray, L: int, gamma: float, provenance: dict[str, Any]) -> np.ndarray:
@@ -279,11 +214,11 @@ def audit_labels(labels_path: Path | str, oracle: Any, out: Path | str, config: 
     segs, inv = np.unique(np.concatenate([pa, pb]), return_inverse=True)
     ia, ib = inv[:len(pa)], inv[len(pa):]
     starts = np.asarray(labels.segment_step_index, np.int64)[segs]
-    states = _states(r, starts, L)
+    states = segment_states(r, starts, L)
     manifest = _manifest(source.rollouts_sha256, oracle.sha256, actor.sha256(), float(oracle.alpha), gamma,
                          states.keys, config)
     known = _reused_values(Path(reuse), manifest) if reuse is not None else {}
-    jobs = _jobs(r, states, actor, float(oracle.alpha), gamma, config, skip=set(known))
+    jobs = value_jobs(r, states, actor, float(oracle.alpha), gamma, config, skip=set(known))
     total_steps = sum(j.env_steps for j in jobs)
 
     from pplkit.record.journal import Journal
@@ -321,7 +256,7 @@ def audit_labels(labels_path: Path | str, oracle: Any, out: Path | str, config: 
             finally:
                 if own:
                     ex.close()
-        values = _state_values(oracle, states, jobs, results, known, gamma, config)
+        values = state_values(oracle, states, jobs, results, known, gamma, config)
         report, seg_table, pair_table = _assess(r, labels, oracle, source, states, values, segs, starts, ia, ib,
                                                 pair_rows, gamma, config)
         report["inputs"]["command"] = command
@@ -335,42 +270,7 @@ def audit_labels(labels_path: Path | str, oracle: Any, out: Path | str, config: 
                        units_run=len(todo), units_total=len(jobs), seconds=time.perf_counter() - t0)
 
 
-@dataclasses.dataclass(frozen=True)
-class _Values:
-    """V̂, Var V̂, V̂_soft, Var V̂_soft per state (n,), and the restore check over the advanced rows."""
-
-    v_hard: np.ndarray
-    var_hard: np.ndarray
-    v_soft: np.ndarray
-    var_soft: np.ndarray
-    restore_error: float | None
-    restore_checked: int
-
-
-def _state_values(oracle: Any, states: _States, jobs: list[ValueJob], results: dict[int, dict[str, np.ndarray]],
-                  known: dict[int, tuple[float, float, float, float]], gamma: float, config: AuditConfig) -> _Values:
-    """Each state's Monte-Carlo values: rollouts' sums plus γ^H × the critic at their last states."""
-    K = config.rollouts
-    n = len(states.keys)
-    v_hard, var_hard, v_soft, var_soft = (np.zeros(n) for _ in range(4))
-    for i, key in enumerate(states.keys):
-        if int(key) in known:
-            v_hard[i], var_hard[i], v_soft[i], var_soft[i] = known[int(key)]
-    errors = []
-    for job in jobs:
-        res = results[job.unit]
-        boot_hard, boot_soft = _bootstrap(oracle, res["final_obs"], res["discount"], gamma, config)
-        hard = res["hard"] + res["discount"] * boot_hard  # (R, K)
-        soft = res["soft"] + res["discount"] * boot_soft
-        where = np.searchsorted(states.keys, job.keys)
-        v_hard[where], var_hard[where] = hard.mean(axis=1), hard.var(axis=1, ddof=1) / K
-        v_soft[where], var_soft[where] = soft.mean(axis=1), soft.var(axis=1, ddof=1) / K
-        errors.append(res["restore_error"][np.isfinite(res["restore_error"])])
-    err = np.concatenate(errors) if errors else np.zeros(0)
-    return _Values(v_hard, var_hard, v_soft, var_soft, float(err.max()) if err.size else None, int(err.size))
-
-
-def _assess(r: Any, labels: Any, oracle: Any, source: Any, states: _States, values: _Values, segs: np.ndarray,
+def _assess(r: Any, labels: Any, oracle: Any, source: Any, states: States, values: StateValues, segs: np.ndarray,
             starts: np.ndarray, ia: np.ndarray, ib: np.ndarray, pair_rows: np.ndarray, gamma: float,
             config: AuditConfig) -> tuple[dict[str, Any], pd.DataFrame, pd.DataFrame]:
     """Values per state → truth per segment → agreement per score model; the report and two tables."""
@@ -476,7 +376,7 @@ def _assess(r: Any, labels: Any, oracle: Any, source: Any, states: _States, valu
     return report, seg_table, pair_table
 
 
-def _write(out: Path, report: dict[str, Any], seg_table: pd.DataFrame, pair_table: pd.DataFrame, values: _Values,
+def _write(out: Path, report: dict[str, Any], seg_table: pd.DataFrame, pair_table: pd.DataFrame, values: StateValues,
            manifest: dict[str, Any], keys: np.ndarray) -> list[Path]:
     from pplkit.audit.plots import plot_audit
 

@@ -117,7 +117,10 @@ def check_kl_log_std_min(bound: float | None) -> None:
 
 @dataclasses.dataclass
 class PassStats:
-    """What the critic pass did: distinct states, (state, action) critic evaluations, seconds."""
+    """What the critic pass did: distinct states, (state, action) critic evaluations, seconds.
+
+    ``mc_*``: mc-advantage's Monte-Carlo pass (distinct states rolled out from, env steps, seconds).
+    """
 
     value_states: int = 0
     critic_pairs: int = 0
@@ -125,6 +128,9 @@ class PassStats:
     critic_seconds: float = 0.0
     kl_seconds: float = 0.0
     kl_clamped_states: int = 0
+    mc_states: int = 0
+    mc_env_steps: int = 0
+    mc_seconds: float = 0.0
 
 
 @dataclasses.dataclass

@@ -10,7 +10,8 @@ arrays, bit for bit (same ``content_sha256``).
 
 Seeds: one ``seed``; each random use has its own stream ``SeedSequence([seed, stream])``:
 1 segments, 2 the actions for V (per noise page), 3 / 103 the Monte-Carlo KL draws, 4 the
-label draws (Bernoulli, mistakes), 6 the policy-label noise (per noise page of steps).
+label draws (Bernoulli, mistakes), 6 the policy-label noise (per noise page of steps), 7 the
+action noise of mc-advantage's rollouts (per state key and rollout, :mod:`pplkit.label.monte_carlo`).
 
 Files carry the root attribute ``label_definitions`` (:data:`pplkit.storage.labels.LABEL_DEFINITIONS`):
 3 for the definitions written here (policy-regret's KL with the log-std floor
@@ -33,6 +34,9 @@ from pplkit.executor import Executor
 from pplkit.label.critic import KL_LOG_STD_RANGE, CriticConfig, PassStats, ProgressFn, check_gamma, check_kl_log_std_min
 from pplkit.label.discounting import WindowWeights
 from pplkit.label.kl_bound import DEFAULT_KL_LOG_STD_MIN, bound_report, parse_kl_log_std_min
+from pplkit.label.monte_carlo import MAX_HORIZON as MC_MAX_HORIZON
+from pplkit.label.monte_carlo import MAX_ROLLOUTS as MC_MAX_ROLLOUTS
+from pplkit.label.monte_carlo import STREAM_ROLLOUTS, MonteCarloConfig, check_env_steps, check_restorable
 from pplkit.label.preferences import (
     STREAM_POLICY_LABEL_NOISE,
     PairLabels,
@@ -53,7 +57,7 @@ from pplkit.label.segments import PAIRINGS, Segments, make_pairs, pair_count, po
 from pplkit.label.step_noise import NOISE_PAGE_STEPS, STREAM_KL, STREAM_VALUE_ACTIONS
 from pplkit.label.truncation import DEFAULT_TAIL, check_tail
 from pplkit.label.truncation import describe as describe_tail
-from pplkit.options import option
+from pplkit.options import check_options, option
 from pplkit.storage.atomic import claim_output, refuse_output_onto_inputs
 from pplkit.storage.h5 import COMPRESSIONS, compression_or_none
 from pplkit.storage.labels import POLICY_LABEL_MODES, Labels, PolicyLabels, write_labels
@@ -98,7 +102,7 @@ class LabelConfig:
 
     scores: tuple[str, ...] = option(
         ("advantage",), flag="--score",
-        help="Score model(s): reward, advantage, advantage-td, policy-regret. Repeat or comma-separate.")
+        help="Score model(s): reward, advantage, advantage-td, policy-regret, mc-advantage. Repeat or comma-separate.")
     label_score: str | None = option(None, help="Score model the labels use (default: the first --score).")
     gamma: float = option(0.99, help="Discount γ of the scores.")
     value_samples: int = option(64, help="N actions sampled from the oracle per state for V.")
@@ -138,6 +142,13 @@ class LabelConfig:
         help="policy-regret: floor on the log-std of π* and β inside the KL only (not Q, V or sampling); "
              "none for no floor (CPL's actor bound is -5, SB3's -20).")
 
+    mc_rollouts: int = option(
+        8, low=2, high=MC_MAX_ROLLOUTS, hint="pass e.g. --mc-rollouts 8 (two or more: the standard error needs two)",
+        help="mc-advantage: oracle rollouts K from each restored state (K ≥ 2; the error falls as 1/√K).")
+    mc_horizon: int = option(
+        400, low=1, high=MC_MAX_HORIZON, hint="pass e.g. --mc-horizon 400",
+        help="mc-advantage: steps H each rollout runs, time limit ignored; then γ^H × the critic's V.")
+
     @property
     def score_names(self) -> tuple[str, ...]:
         """The score models, checked, in order."""
@@ -171,6 +182,11 @@ class LabelConfig:
             kl_log_std_min=self.kl_log_std_min,
         )
 
+    def monte_carlo(self) -> MonteCarloConfig:
+        """Settings of mc-advantage's rollouts: K, H, the label seed (stream 7), N = ``value_samples`` for the bootstrap."""
+        return MonteCarloConfig(rollouts=self.mc_rollouts, horizon=self.mc_horizon, seed=self.seed,
+                                bootstrap_samples=self.value_samples)
+
     def teacher(self) -> TeacherConfig:
         """The label model with its corruptions."""
         return TeacherConfig(
@@ -199,9 +215,9 @@ class LabelConfig:
         if self.segments < 2:
             raise PplkitError(f"--segments {self.segments} makes no pair", "pass --segments 2 or more")
         pair_count(self.segments, self.pairing)
-        if self.myopic_gamma is not None and label_score == "advantage-td":
+        if self.myopic_gamma is not None and label_score in ("advantage-td", "mc-advantage"):
             raise PplkitError(
-                "--myopic-gamma needs a per-step score, but the label uses advantage-td",
+                f"--myopic-gamma needs a per-step score, but the label uses {label_score}",
                 "label with reward, advantage or policy-regret",
             )
         if self.policy_labels is not None and self.policy_labels not in POLICY_LABEL_MODES:
@@ -210,6 +226,12 @@ class LabelConfig:
             raise PplkitError("--policy-label-noise needs --policy-labels noisy", "add --policy-labels noisy")
         if self.compression not in COMPRESSIONS:
             raise PplkitError(f"unknown --compression {self.compression!r}", "use gzip, lzf or none")
+        check_options(self)  # the declared ranges (--mc-rollouts, --mc-horizon, …)
+        if "mc-advantage" in self.score_names:
+            check_env_steps(2 * self.segments * self.mc_rollouts * self.mc_horizon,
+                            f"mc-advantage with --segments {self.segments} × --mc-rollouts {self.mc_rollouts} × "
+                            f"--mc-horizon {self.mc_horizon} (2 K H a segment)",
+                            "label fewer segments, or pass a smaller --mc-rollouts or --mc-horizon")
 
     def to_dict(self) -> dict[str, Any]:
         """Every parameter as plain JSON."""
@@ -303,7 +325,7 @@ class LabelledPairs:
 def label_segments(
     rollouts: Rollouts, segments: Segments, pair_a: np.ndarray, pair_b: np.ndarray, oracle: OracleLike | None,
     config: LabelConfig, *, progress: ProgressFn | None = None, executor: Executor | None = None,
-    noise_keys: np.ndarray | None = None,
+    noise_keys: np.ndarray | None = None, mc_progress: ProgressFn | None = None,
 ) -> LabelledPairs:
     """Score ``segments`` of ``rollouts`` and label the candidate pairs ``(pair_a, pair_b) (M0,)``.
 
@@ -312,6 +334,7 @@ def label_segments(
     model with its corruptions (stream ``[seed, 4]``), flip probabilities. ``config`` must be
     checked (:meth:`LabelConfig.check`); its segment sampling options are not read here.
     ``noise_keys (T,) int64``: the step ids keying every seeded draw (default: the rows).
+    ``mc_progress(env_steps_done, total)``: mc-advantage's rollouts (default: ``progress``).
     Skipping every pair is not an error here (M = 0).
     """
     names = config.score_names
@@ -331,7 +354,7 @@ def label_segments(
     results, stats = compute_scores(
         names, rollouts, segments, model=oracle.model if (oracle is not None and uses_oracle) else None,
         alpha=float(oracle.alpha) if (oracle is not None and uses_oracle) else 0.0, config=critic, progress=progress,
-        executor=executor, noise_keys=noise_keys,
+        executor=executor, noise_keys=noise_keys, monte_carlo=config.monte_carlo(), mc_progress=mc_progress,
     )
     chosen = results[label_score]
     scores = {n: r.values for n, r in results.items()}
@@ -361,7 +384,7 @@ def label_segments(
 
 def build_labels(
     rollouts: Rollouts, oracle: OracleLike | None, config: LabelConfig, *, rollouts_path: str = "<memory>",
-    progress: ProgressFn | None = None, executor: Executor | None = None,
+    progress: ProgressFn | None = None, executor: Executor | None = None, mc_progress: ProgressFn | None = None,
 ) -> Labels:
     """Everything of :func:`label_rollouts` except reading and writing files."""
     config.check()
@@ -370,6 +393,8 @@ def build_labels(
     teacher = config.teacher()
     critic = config.critic_config()
     _check_oracle(oracle, rollouts, config)
+    if "mc-advantage" in names:
+        check_restorable(rollouts)
     uses_oracle = bool(config.critic_scores)
 
     segments = sample_segments(
@@ -377,7 +402,8 @@ def build_labels(
         config.segments, config.segment_length, _rng(config.seed, STREAM_SEGMENTS), config.policies,
     )
     pair_a, pair_b = make_pairs(segments.n_segments, config.pairing)
-    done = label_segments(rollouts, segments, pair_a, pair_b, oracle, config, progress=progress, executor=executor)
+    done = label_segments(rollouts, segments, pair_a, pair_b, oracle, config, progress=progress, executor=executor,
+                          mc_progress=mc_progress)
     labelled, a, b, flip, s = done.labelled, done.a, done.b, done.flip, done.results[label_score].values
     scores, stderr, policy_labels, stats = done.scores, done.stderr, done.policy_labels, done.stats
     if len(a) == 0:
@@ -398,7 +424,8 @@ def build_labels(
         },
         "oracle": None if (oracle is None or not uses_oracle) else {
             "id": str(oracle.id), "sha256": str(oracle.sha256), "path": str(oracle.path), "alpha": float(oracle.alpha),
-            "refit": getattr(oracle, "refit", None),  # pplkit oracle refit's record (parent, steps, TD errors), else None
+            # a refit oracle's record (pplkit oracle refit: parent, rollouts, steps, TD errors); absent otherwise
+            **({"refit": oracle.refit} if getattr(oracle, "refit", None) else {}),
         },
         "config": config.to_dict(),
         "segments": {
@@ -414,6 +441,7 @@ def build_labels(
             "truncation_tail": {**describe_tail(config.truncation_tail, config.tail_window, config.gamma),
                                 "applies_to": "policy-regret", "used": "policy-regret" in names},
             "kl_log_std_min": done.kl_bound, "score_parts": sorted(done.parts),
+            "mc_advantage": getattr(done.results.get("mc-advantage"), "run", None),
         },
         "label": {**teacher.to_dict(), "candidate_pairs": int(len(pair_a)), "skipped_pairs": int(len(pair_a) - len(a)),
                   "flip_probability": flip is not None, "bradley_terry": _bradley_terry(teacher, labelled.temperature)},
@@ -426,7 +454,8 @@ def build_labels(
             "streams": {"segments": [config.seed, STREAM_SEGMENTS], "value_actions": [config.seed, STREAM_VALUE_ACTIONS, "page"],
                         "kl_normal": [config.seed, STREAM_KL, "page"], "kl_uniform": [config.seed, STREAM_KL + 100, "page"],
                         "labels": [config.seed, STREAM_LABELS],
-                        "policy_label_noise": [config.seed, STREAM_POLICY_LABEL_NOISE, "page"]},
+                        "policy_label_noise": [config.seed, STREAM_POLICY_LABEL_NOISE, "page"],
+                        "mc_rollouts": [config.seed, STREAM_ROLLOUTS, "state key", "rollout"]},
         },
     }
     labels = Labels(
@@ -454,11 +483,14 @@ def _bradley_terry(teacher: TeacherConfig, tau: float | None) -> dict[str, Any] 
 def label_rollouts(
     rollouts_path: Path | str, oracle: OracleLike | None, out: Path | str, config: LabelConfig, *,
     progress: ProgressFn | None = None, command: str | None = None, executor: Executor | None = None,
+    mc_progress: ProgressFn | None = None,
 ) -> Labels:
     """Label the rollouts file ``rollouts_path`` with ``oracle`` (``None`` for reward only); write ``out``.
 
     Returns the :class:`Labels` written; ``labels.attrs["content_sha256"]`` is the file's checksum.
-    ``executor`` runs the critic pass as its units (:mod:`pplkit.build.ray_executor`); same file.
+    ``executor`` runs the critic pass and mc-advantage's rollouts as its units
+    (:mod:`pplkit.build.ray_executor`); same file. ``progress(states_done, total)`` follows the
+    critic pass, ``mc_progress(env_steps_done, total)`` mc-advantage's rollouts (default: ``progress``).
     """
     config.check()
     rollouts_path = Path(rollouts_path)
@@ -473,7 +505,7 @@ def label_rollouts(
         rollouts = read_rollouts(rollouts_path, lazy=executor is None or executor.in_process)
         try:
             labels = build_labels(rollouts, oracle, config, rollouts_path=str(rollouts_path.resolve()), progress=progress,
-                                  executor=executor)
+                                  executor=executor, mc_progress=mc_progress)
         finally:
             rollouts.close()
         digest = write_labels(out, labels, compression=config.compression, command=command)

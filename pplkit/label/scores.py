@@ -57,6 +57,16 @@ Q(s, a) is the mean of the twin critics (``q_reduce="mean"``) or their minimum (
   (``CriticConfig.kl_log_std_min``, :mod:`pplkit.label.kl_bound`) ``SegmentScores.unbounded``
   holds the score without it, from the same pass.
 
+* ``mc-advantage`` (Monte-Carlo ground truth; :mod:`pplkit.label.monte_carlo`)::
+
+      S = Σ_{k<L} γ^k r_{t0+k} + γ^L V̂(s_L) − V̂(s_0),
+      V̂(s) = (1/K) Σ_j [Σ_{t<H} γ^t r_t + γ^H V_critic(s_H)]   (K rollouts of π* from the restored s)
+
+  The telescoped true advantage sum Σ_k γ^k A(s_k, a_k) under deterministic dynamics, s_L the
+  state after the segment's last step; the critic enters only through γ^H. Its noise is
+  that of the two values: Var S = Var V̂(s_0) + γ^(2L) Var V̂(s_L), Var V̂ = s²/K, values at
+  different states independent (their rollouts' noise is keyed by state).
+
 Per-step quantities (Q, V, V_soft, KL) depend on the step, not the segment: they are computed
 once per distinct recorded step that segments need, batched through torch under
 ``inference_mode``, and segment scores come from discounted suffix sums (O(T)), so
@@ -83,7 +93,7 @@ import abc
 import dataclasses
 import math
 from collections.abc import Iterable
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
@@ -94,6 +104,9 @@ from pplkit.label.critic_pass import estimate_steps
 from pplkit.label.discounting import EpisodeLayout, WindowWeights, future_kl, tail_kl, window_sums
 from pplkit.label.segments import Segments, covered_steps
 from pplkit.label.truncation import DEFAULT_TAIL, check_tail, tail_rows, tail_values, window_of
+
+if TYPE_CHECKING:
+    from pplkit.label.monte_carlo import MonteCarloConfig, MonteCarloValues
 
 # The parts of a policy-regret score, in the order they add up (``score_parts/policy-regret.<part>``):
 # Σγ^k [Q − V], −α Σγ^k Ĥ, −α Σγ^k K^rec (recorded future), −α Σγ^k γ^(T−t) C (truncation tail).
@@ -187,11 +200,45 @@ class EndpointScores(SegmentScores):
 
 
 @dataclasses.dataclass
+class StateValueScores(SegmentScores):
+    """mc-advantage: noise only from V̂ at each segment's two states.
+
+    ``first``/``last (K,)``: index of each segment's s_0 and s_L among the distinct states;
+    ``state_var (n,)``: Var V̂ of each state (0 after a termination); ``gamma_L``: γ^L;
+    ``run``: what the Monte-Carlo pass did (provenance ``scores.mc_advantage``).
+    """
+
+    first: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    last: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    state_var: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    gamma_L: float = 1.0
+    run: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def difference_variance(self, a: np.ndarray, b: np.ndarray, weights: WindowWeights | None = None) -> np.ndarray | None:
+        """Var_a + Var_b − 2 Cov_ab; two segments share noise only through a state both read.
+
+        S = P + g V̂(s_L) − V̂(s_0) with g = γ^L: a state that is s_i of a and s_j of b adds
+        c_i c_j Var V̂ to Cov_ab (c_0 = −1, c_L = g): −g Var where one's s_L is the other's s_0,
+        Var or g² Var where both read it in the same place (a segment paired with itself).
+        """
+        g = self.gamma_L
+        ends = ((self.first, -1.0), (self.last, g))
+        var = self.state_var[self.first] + g * g * self.state_var[self.last]
+        cov = np.zeros(len(a), dtype=np.float64)
+        for ia, ca in ends:
+            for ib, cb in ends:
+                sa, sb = ia[a], ib[b]
+                cov += np.where(sa == sb, ca * cb * self.state_var[sa], 0.0)
+        return np.maximum(var[a] + var[b] - 2 * cov, 0.0)
+
+
+@dataclasses.dataclass
 class ScoreContext:
     """Everything a score model reads: rewards, layout, segments, oracle estimates, γ, α.
 
     ``terminated (E,) bool`` (``None``: no episode terminated), ``truncation_tail`` and
-    ``tail_window``: the KL tail after each episode's end (:mod:`pplkit.label.truncation`).
+    ``tail_window``: the KL tail after each episode's end (:mod:`pplkit.label.truncation`);
+    ``monte_carlo``: the values at the segments' states (mc-advantage).
     """
 
     rewards: np.ndarray
@@ -203,6 +250,7 @@ class ScoreContext:
     terminated: np.ndarray | None = None
     truncation_tail: str = DEFAULT_TAIL
     tail_window: int | None = None
+    monte_carlo: MonteCarloValues | None = None
 
 
 class ScoreModel(abc.ABC):
@@ -210,6 +258,7 @@ class ScoreModel(abc.ABC):
 
     name: ClassVar[str]
     uses_critic: ClassVar[bool] = True
+    uses_rollouts: ClassVar[bool] = False  # Monte-Carlo rollouts from restored simulator states
 
     def value_steps(self, segments: Segments, n_steps: int) -> np.ndarray | None:
         """(T,) bool: steps needing Q, V and V_soft (``None`` if none)."""
@@ -356,6 +405,46 @@ class PolicyRegretScore(ScoreModel):
         return tail_values(kl, ctx.layout.offset, ctx.layout.length, open_end, ctx.gamma, ctx.truncation_tail, window)
 
 
+class MonteCarloAdvantageScore(ScoreModel):
+    """``mc-advantage``: S = Σ_{k<L} γ^k r_{t0+k} + γ^L V̂(s_L) − V̂(s_0), V̂ from K rollouts of π* (no per-step pass)."""
+
+    name = "mc-advantage"
+    uses_rollouts = True
+
+    def compute(self, ctx: ScoreContext) -> SegmentScores:
+        mc = ctx.monte_carlo
+        assert mc is not None
+        seg = ctx.segments
+        L = seg.length
+        if len(mc.states.first) != seg.n_segments:
+            raise RuntimeError("Monte-Carlo values of other segments")  # a bug, not user input
+        rewards = np.asarray(ctx.rewards, dtype=np.float64)[seg.step_rows().reshape(-1)].reshape(seg.n_segments, L)
+        partial = (rewards * ctx.gamma ** np.arange(L)[None, :]).sum(axis=1)
+        g = ctx.gamma ** L
+        v, var = mc.values.v_hard, mc.values.var_hard
+        f, la = mc.states.first, mc.states.last
+        values = partial + g * v[la] - v[f]
+        stderr = np.sqrt(var[f] + g ** 2 * var[la])
+        return StateValueScores(self.name, values, stderr, seg, ctx.layout, first=f, last=la, state_var=var, gamma_L=g,
+                                run=monte_carlo_record(mc))
+
+
+def monte_carlo_record(mc: MonteCarloValues) -> dict[str, Any]:
+    """Provenance of a Monte-Carlo pass (``scores.mc_advantage``): settings, seed stream, cost."""
+    from pplkit.label.monte_carlo import STREAM_ROLLOUTS
+
+    s = mc.settings
+    return {
+        "rollouts": s.rollouts, "horizon": s.horizon, "seed": s.seed,
+        "stream": [s.seed, STREAM_ROLLOUTS, "state key", "rollout"], "bootstrap_samples": s.bootstrap_samples,
+        "bootstrap": "γ^H × the critic's V (mean of the twin critics) at the last state, 0 after a termination",
+        "time_limit": "ignored: rollouts run H steps past any state", "envs_in_lockstep": s.envs,
+        "states": int(len(mc.states.keys)), "states_terminal": int(mc.states.zero.sum()), "units": mc.units,
+        "env_steps": mc.env_steps, "env_steps_bound": mc.env_steps_bound,
+        "restore_max_abs_error": mc.values.restore_error, "restore_checked": mc.values.restore_checked,
+    }
+
+
 def _window(ctx: ScoreContext, x: np.ndarray) -> np.ndarray:
     """Σ_k γ^k x_{t0+k} of each segment of ``ctx``, (K,)."""
     w = WindowWeights.discounted(ctx.gamma)
@@ -370,7 +459,7 @@ def _open_end(ctx: ScoreContext) -> np.ndarray:
 
 
 SCORE_MODELS: dict[str, type[ScoreModel]] = {
-    cls.name: cls for cls in (RewardScore, AdvantageScore, AdvantageTDScore, PolicyRegretScore)
+    cls.name: cls for cls in (RewardScore, AdvantageScore, AdvantageTDScore, PolicyRegretScore, MonteCarloAdvantageScore)
 }
 
 
@@ -426,19 +515,29 @@ def check_densities(rollouts: Any, segments: Segments) -> None:
 def compute_scores(
     names: Iterable[str], rollouts: Any, segments: Segments, *, model: Any = None, alpha: float = 0.0,
     config: CriticConfig = CriticConfig(), progress: ProgressFn | None = None, executor: Executor | None = None,
-    noise_keys: np.ndarray | None = None,
+    noise_keys: np.ndarray | None = None, monte_carlo: MonteCarloConfig | None = None,
+    mc_progress: ProgressFn | None = None,
 ) -> tuple[dict[str, SegmentScores], PassStats]:
     """Scores of ``segments`` under each named model, sharing one per-step critic pass.
 
     The steps any model needs are united first, so each distinct step is evaluated once;
     ``executor`` runs that pass as units (:func:`estimate_steps`). ``noise_keys (T,)``: the
     step ids keying the Monte-Carlo draws (:func:`estimate_steps`).
+
+    ``mc-advantage`` rolls π* out from the segments' two states each (each distinct state
+    once, one unit per episode, on ``executor`` when given): ``monte_carlo`` says how
+    (default: K = 8, H = 400, ``config.seed``, N = ``config.value_samples`` for the
+    bootstrap); ``mc_progress(env_steps_done, env_steps_total)`` follows it (default:
+    ``progress``). Every refusal (no simulator states, an actor not runnable in numpy, too
+    many env steps) comes before the critic pass.
     """
     models = [SCORE_MODELS[n]() for n in names]
     layout = EpisodeLayout(np.asarray(rollouts.episode_offset, np.int64), np.asarray(rollouts.episode_length, np.int64))
     T = rollouts.n_steps
     terminated = np.asarray(rollouts.episode_terminated, dtype=bool)
     estimates = None
+    mc_values = None
+    stats = PassStats()
     if any(m.uses_critic for m in models):
         if model is None:
             needing = [m.name for m in models if m.uses_critic]
@@ -448,6 +547,12 @@ def compute_scores(
         if any(isinstance(m, PolicyRegretScore) for m in models):
             check_tail(config.truncation_tail, config.tail_window, config.gamma)
             check_densities(rollouts, segments)
+        plan = None
+        if any(m.uses_rollouts for m in models):
+            from pplkit.label.monte_carlo import MonteCarloConfig, plan_values
+
+            settings = monte_carlo or MonteCarloConfig(seed=config.seed, bootstrap_samples=config.value_samples)
+            plan = plan_values(rollouts, model, alpha, segments.step_index, segments.length, config.gamma, settings)
         value_mask = np.zeros(T, dtype=bool)
         kl_mask = np.zeros(T, dtype=bool)
         open_end = ~terminated
@@ -459,10 +564,19 @@ def compute_scores(
             ks = m.kl_steps(segments, layout, open_end, window)
             if ks is not None:
                 kl_mask |= ks
-        estimates = estimate_steps(model, alpha, rollouts, value_mask, kl_mask, config, progress, executor, noise_keys)
+        if value_mask.any() or kl_mask.any():
+            estimates = estimate_steps(model, alpha, rollouts, value_mask, kl_mask, config, progress, executor, noise_keys)
+            stats = estimates.stats
+        if plan is not None:
+            from pplkit.label.monte_carlo import Critic, run_values
+
+            mc_values = run_values(plan, Critic(model, float(alpha)), executor=executor,
+                                   progress=mc_progress if mc_progress is not None else progress)
+            stats.mc_states, stats.mc_env_steps = len(plan.states.keys), mc_values.env_steps
+            stats.mc_seconds = mc_values.seconds
     elif not (math.isfinite(config.gamma) and 0.0 < config.gamma <= 1.0):
         raise PplkitError(f"--gamma {config.gamma} is outside (0, 1]", "pass a discount such as 0.99")
     ctx = ScoreContext(np.asarray(rollouts.rewards, dtype=np.float64), layout, segments, config.gamma, estimates, float(alpha),
-                       terminated, config.truncation_tail, config.tail_window)
+                       terminated, config.truncation_tail, config.tail_window, mc_values)
     results = {m.name: m.compute(ctx) for m in models}
-    return results, (estimates.stats if estimates is not None else PassStats())
+    return results, stats

@@ -58,7 +58,7 @@ from pplkit._version import __version__
 from pplkit.errors import PplkitError
 from pplkit.options import check_options, option
 from pplkit.oracle.zoo import ZOO_FILE, Zoo, ZooEntry, load_zoo, write_zoo
-from pplkit.storage.atomic import output_lock
+from pplkit.storage.atomic import output_lock, pid_alive
 from pplkit.storage.checksums import file_sha256
 from pplkit.threads import compute_threads
 
@@ -260,22 +260,12 @@ def _refit_path(entry: ZooEntry, taken: set[str]) -> str:
 # --------------------------------------------------------------------------- the folder, atomically
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _sweep_temps(out: Path) -> None:
     """Remove temporary folders beside ``out`` that killed refits (dead processes) left."""
     prefix = f".{out.name}{TEMP_PREFIX}"
     for entry in out.parent.iterdir():
         pid = entry.name[len(prefix):]
-        if entry.name.startswith(prefix) and pid.isdigit() and not _pid_alive(int(pid)) and entry.is_dir():
+        if entry.name.startswith(prefix) and pid.isdigit() and not pid_alive(int(pid)) and entry.is_dir():
             shutil.rmtree(entry, ignore_errors=True)
 
 

@@ -144,7 +144,8 @@ def rollouts_transitions(path: Path | str, desc: EnvDescription, observation_spa
         )
         record = {"path": str(path.resolve()), "content_sha256": digest, "env_id": r.env.env_id, "n_steps": r.n_steps,
                   "n_episodes": r.n_episodes, "policies": r.policy_ids(),
-                  "terminations": int(transitions.dones.sum()), "truncations": int(np.asarray(r.episode_truncated).sum())}
+                  "terminations": int(transitions.dones.sum()),
+                  "truncations": None if r.episode_truncated is None else int(np.asarray(r.episode_truncated).sum())}
     finally:
         r.close()
     return transitions, record

@@ -157,7 +157,8 @@ def restore_step(env: gym.Env, spec: SimStateSpec, state: np.ndarray, observatio
     if reset_seed is not None:
         replay_reset(env, reset_seed)
     model, data = _mujoco_parts(env)  # type: ignore[misc]
-    state = np.asarray(state, dtype=np.float64)
+    # a writable copy: MuJoCo's binding refuses read-only arrays (Ray hands units read-only views)
+    state = np.array(state, dtype=np.float64, copy=True)
     mujoco.mj_setState(model, data, state, spec.bitmask)
     # Positions of bodies and sites (what observations and renders read) follow from qpos;
     # mj_forward computes them but also rewrites the solver's warm start, so set the state again.

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from pplkit.executor import kill_pool
 from pplkit.render.backend import backend_environment, use_backend
 from pplkit.render.frames import RenderSettings
 
@@ -187,11 +188,7 @@ def worker_pool(processes: int, backend: str) -> Iterator[concurrent.futures.Pro
     try:
         yield pool
     except BaseException:
-        processes_ = list(getattr(pool, "_processes", {}).values())  # the pool offers no public kill
-        pool.shutdown(wait=False, cancel_futures=True)
-        for p in processes_:
-            with contextlib.suppress(Exception):
-                p.terminate()
+        kill_pool(pool)
         raise
     else:
         pool.shutdown(wait=True)

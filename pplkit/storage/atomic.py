@@ -29,7 +29,8 @@ def temp_path_for(final: Path, pid: int | None = None) -> Path:
     return final.parent / f".{final.name}{TEMP_MARK}{os.getpid() if pid is None else pid}"
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` is running (a temp file or folder of a dead writer may be swept)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -42,7 +43,7 @@ def _pid_alive(pid: int) -> bool:
 def _remove_if_dead_writers(entry: Path, prefix: str) -> bool:
     """Unlink ``entry`` if it is ``<prefix><pid>`` of a process that no longer runs; return whether it was."""
     pid_text = entry.name[len(prefix):] if entry.name.startswith(prefix) else ""
-    if not pid_text.isdigit() or _pid_alive(int(pid_text)):
+    if not pid_text.isdigit() or pid_alive(int(pid_text)):
         return False
     try:
         entry.unlink()
