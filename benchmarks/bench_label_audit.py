@@ -47,7 +47,9 @@ def label_options(labels: Path) -> list[str]:
 
     with h5py.File(labels, "r") as f:
         config = json.loads(f.attrs["provenance"])["config"]
-    shares = ",".join(f"{k}={v}" for k, v in config["policies"].items())
+        order = [p.decode() if isinstance(p, bytes) else str(p) for p in f["policies/id"][:]]
+    # in the policy table's order: the segments are drawn policy by policy in the order the shares are given
+    shares = ",".join(f"{k}={config['policies'][k]}" for k in sorted(config["policies"], key=order.index))
     return ["--score", ",".join(config["scores"]), "--label-score", config["label_score"], "--segments",
             str(config["segments"]), "--segment-length", str(config["segment_length"]), "--pairing", config["pairing"],
             "--policy-shares", shares, "--policy-labels", config["policy_labels"], "--gamma", str(config["gamma"]),

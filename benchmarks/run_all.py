@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SEPARATE = {"bench_learning", "bench_scale"}  # run with --only NAME, or make bench-learning / bench-scale
+SEPARATE = {"bench_learning", "bench_scale", "bench_label_audit"}  # run with --only NAME, or make bench-learning / bench-scale
 
 
 def machine() -> str:

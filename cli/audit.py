@@ -63,6 +63,11 @@ def print_report(report: dict[str, Any]) -> None:
         err.add_row(model, *[f"{_num(entry['error'][p]['mean'])} ± {_num(entry['error'][p]['std'])}; "
                              f"{_num(entry['error'][p]['slope_per_100_steps'])}" for p in policies])
     console.print(err)
+    critic = report.get("critic", {}).get("all")
+    if critic:
+        console.print(f"critic V_soft − Monte-Carlo V̂_soft over {critic['states']} states: mean {critic['mean_error']:.3g}, "
+                      f"RMSE {critic['rmse']:.3g} (V̂_soft averages {critic['mc_mean']:.3g}), Spearman ρ "
+                      f"{_num(critic['spearman'])}", soft_wrap=True)
     restore = truth.get("restore_max_abs_error")
     console.print(
         f"truth: K = {truth['rollouts']} rollouts × H = {truth['horizon']} steps per state (time limit ignored), "

@@ -104,6 +104,9 @@ def test_audit_writes_its_report_tables_and_plots(audited):
     d_truth = s.loc[pairs["a"], "truth"].to_numpy() - s.loc[pairs["b"], "truth"].to_numpy()
     np.testing.assert_allclose(d_truth, pairs["truth_delta"])
     assert report["models"]["reward"]["agreement"]["all"]["agree"] == int(np.sum(np.sign(d_reward) == np.sign(d_truth)))
+    critic = report["critic"]["all"]
+    assert critic["states"] == report["truth"]["states"] - report["truth"]["states_terminal"]
+    assert critic["rmse"] >= abs(critic["mean_error"]) and set(report["critic"]) >= {"all", "sac-step1000-sr0.20"}
     assert {p.name for p in out.glob("audit_*.png")} == {f"audit_{m}.png" for m in report["models"]}
     assert "label audit: 12 pairs" in output and "wrote" in output
     assert not any(p.name.startswith(".") for p in out.iterdir())  # the journal is gone

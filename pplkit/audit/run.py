@@ -369,11 +369,43 @@ def _assess(r: Any, labels: Any, oracle: Any, source: Any, states: States, value
                   "states": int(n), "states_terminal": int(states.zero.sum()),
                   "mc_se": {"median": float(np.median(truth_se)), "mean": float(np.mean(truth_se))},
                   "abs_delta": {"median": float(np.median(np.abs(d_truth)))}},
+        "critic": _critic_check(r, oracle, states, values, policies, gamma, config),
         "pairs": {"audited": int(len(pair_rows)), "resolved": int(resolved.sum()), "resolved_sigmas": RESOLVED_SIGMAS,
                   "segments": int(len(segs)), "label_score": label_score},
         "models": models,
     }
     return report, seg_table, pair_table
+
+
+def _critic_check(r: Any, oracle: Any, states: States, values: StateValues, policies: list[str], gamma: float,
+                  config: AuditConfig) -> dict[str, Any]:
+    """The audit oracle's critic against the Monte-Carlo values at the audited states, per behaviour policy.
+
+    V_soft,critic(s) = (1/N) Σ_i [Q(s, a_i) − α log π*(a_i|s)] (N = 64) against V̂_soft(s): the
+    critic's own error where the labels read it (mean error, RMSE, Spearman ρ over states).
+    """
+    from pplkit.label.critic import CriticConfig, evaluate_values
+
+    T = r.n_steps
+    live = ~states.zero
+    keys = states.keys[live]
+    rows = np.minimum(keys, T - 1)
+    obs = np.asarray(gather(r.observations, rows), np.float32)
+    after = keys >= T
+    if after.any():
+        obs[after] = np.asarray(r.final_observation)[keys[after] - T]
+    act = np.zeros((len(keys), int(oracle.model.action_space.shape[0])), np.float32)
+    cfg = CriticConfig(gamma=gamma, value_samples=64, seed=config.seed)
+    _q, _v, _vv, v_soft, _vs = evaluate_values(oracle.model, oracle.alpha, obs, act, np.arange(len(keys)), cfg,
+                                               noise_keys=keys.astype(np.int64))
+    mc = values.v_soft[live]
+    policy = np.asarray(r.episode_policy, np.int64)[states.episode[live]]
+    out: dict[str, Any] = {"what": "V_soft of the audit oracle's critic (N = 64) − Monte-Carlo V̂_soft at the audited states"}
+    for name, sel in [("all", np.ones(len(keys), bool))] + [(policies[p], policy == p) for p in np.unique(policy)]:
+        err = v_soft[sel] - mc[sel]
+        out[name] = {"states": int(sel.sum()), "mean_error": float(err.mean()), "rmse": float(np.sqrt(np.mean(err ** 2))),
+                     "mc_mean": float(mc[sel].mean()), "spearman": stats.spearman(v_soft[sel], mc[sel])}
+    return out
 
 
 def _write(out: Path, report: dict[str, Any], seg_table: pd.DataFrame, pair_table: pd.DataFrame, values: StateValues,
