@@ -19,7 +19,7 @@ from typing import Any
 from pplkit.envs import EnvDescription, describe_env
 from pplkit.errors import PplkitError
 from pplkit.oracle.checkpoint import Architecture, LoadedSAC, architecture_from_config, load_sac  # noqa: F401 (re-exported)
-from pplkit.oracle.zoo import ZOO_FILE, Zoo, ZooEntry, load_zoo
+from pplkit.oracle.zoo import ZOO_FILE, Zoo, ZooEntry, load_zoo, refit_summary
 from pplkit.storage.checksums import file_sha256
 
 
@@ -39,7 +39,7 @@ class Oracle:
         env: env description from zoo.json (``None`` for a bare zip).
         entry: the zoo entry (``None`` for a bare zip).
         refit: for the oracle of a zoo made by ``pplkit oracle refit``, the short form of
-            zoo.json's ``refit`` record (:func:`pplkit.oracle.refit.refit_summary`: parent
+            zoo.json's ``refit`` record (:func:`pplkit.oracle.zoo.refit_summary`: parent
             sha256s, rollouts checksums, steps, TD errors before/after); else ``None``.
     """
 
@@ -77,7 +77,6 @@ def _refit_of(zoo: Zoo, sha256: str) -> dict[str, Any] | None:
     record = zoo.meta.get("refit")
     if not isinstance(record, dict) or record.get("checkpoint_sha256") != sha256:
         return None
-    from pplkit.oracle.refit import refit_summary
 
     return refit_summary(record)
 

@@ -57,7 +57,7 @@ import numpy as np
 from pplkit._version import __version__
 from pplkit.errors import PplkitError
 from pplkit.options import check_options, option
-from pplkit.oracle.zoo import ZOO_FILE, Zoo, ZooEntry, load_zoo, write_zoo
+from pplkit.oracle.zoo import ZOO_FILE, Zoo, ZooEntry, load_zoo, refit_summary, write_zoo
 from pplkit.storage.atomic import output_lock, pid_alive
 from pplkit.storage.checksums import file_sha256
 from pplkit.threads import compute_threads
@@ -312,23 +312,6 @@ def _versions() -> dict[str, str]:
 
     return {"pplkit": __version__, "stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
             "numpy": np.__version__, "python": platform.python_version()}
-
-
-def refit_summary(record: dict[str, Any]) -> dict[str, Any]:
-    """The short form of a ``refit`` record that labels carry in their provenance (parent, rollouts, steps, TD errors)."""
-    td = record.get("td_error") if isinstance(record.get("td_error"), dict) else {}
-    parent = record.get("parent") if isinstance(record.get("parent"), dict) else {}
-    return {
-        "parent_zoo_sha256": parent.get("zoo_sha256"),
-        "parent_oracle_sha256": parent.get("oracle_sha256"),
-        "rollouts_content_sha256": [r.get("content_sha256") for r in record.get("rollouts", []) if isinstance(r, dict)],
-        "steps": record.get("steps"),
-        "batch_size": record.get("batch_size"),
-        "online_share": record.get("online_share"),
-        "seed": record.get("seed"),
-        "td_error": {name: {"before": v.get("before"), "after": v.get("after")} for name, v in td.items()
-                     if isinstance(v, dict) and "before" in v},
-    }
 
 
 def refit_zoo(

@@ -218,3 +218,20 @@ def write_zoo(zoo: Zoo) -> Path:
     with atomic_output(path) as tmp:
         tmp.write_text(json.dumps(zoo.to_dict(), indent=2, sort_keys=True) + "\n")
     return path
+def refit_summary(record: dict[str, Any]) -> dict[str, Any]:
+    """The short form of a ``refit`` record that labels carry in their provenance (parent, rollouts, steps, TD errors)."""
+    td = record.get("td_error") if isinstance(record.get("td_error"), dict) else {}
+    parent = record.get("parent") if isinstance(record.get("parent"), dict) else {}
+    return {
+        "parent_zoo_sha256": parent.get("zoo_sha256"),
+        "parent_oracle_sha256": parent.get("oracle_sha256"),
+        "rollouts_content_sha256": [r.get("content_sha256") for r in record.get("rollouts", []) if isinstance(r, dict)],
+        "steps": record.get("steps"),
+        "batch_size": record.get("batch_size"),
+        "online_share": record.get("online_share"),
+        "seed": record.get("seed"),
+        "td_error": {name: {"before": v.get("before"), "after": v.get("after")} for name, v in td.items()
+                     if isinstance(v, dict) and "before" in v},
+    }
+
+
