@@ -313,5 +313,22 @@ def check_options(config: Any, where: str = "", *, keys: bool = False) -> None:
             raise _refuse(field, why, where, name=name)
 
 
+class CheckedConfig:
+    """Base of a stage's frozen config dataclass: a config that exists is a valid one.
+
+    It is checked once, when built (``__post_init__``; ``dataclasses.replace`` builds a new one
+    and so checks again): first every declared option's range (:func:`check_options`), then
+    the stage's cross-field rules (:meth:`check_rules`, e.g. "exactly one of episodes or
+    steps"). Code that receives a config therefore never re-checks it.
+    """
+
+    def __post_init__(self) -> None:
+        check_options(self)
+        self.check_rules()
+
+    def check_rules(self) -> None:
+        """The rules that tie fields together; raise :class:`PplkitError` (none by default)."""
+
+
 __all__ = ["INT_MAX", "INT_MIN", "SEED_HINT", "SEED_MAX",
-           "OptionField", "OptionInfo", "check_options", "option", "option_fields", "options_from_mapping"]
+           "CheckedConfig", "OptionField", "OptionInfo", "check_options", "option", "option_fields", "options_from_mapping"]
