@@ -76,9 +76,12 @@ test: install-test install-browser
 test-fast: install-test
 	$(PY) -m pytest -m "not slow" --durations=10 $(PYTEST_ARGS)
 
-# ruff, configured in pyproject.toml (rules, line length, per-file exceptions).
+# ruff and mypy, both configured in pyproject.toml (ruff: rules, line length, per-file exceptions;
+# mypy: the library, every ignore with its code). The same two run as pre-commit hooks
+# (.pre-commit-config.yaml; `$(VENV)/bin/pre-commit install` once per clone).
 lint: install-test
 	$(VENV)/bin/ruff check .
+	$(PY) -m mypy
 
 bench: install-test
 	$(PY) -m benchmarks.run_all

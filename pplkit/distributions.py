@@ -81,7 +81,7 @@ def squashed_log_prob_of_noise(noise: torch.Tensor, log_std: torch.Tensor, unit_
 def censored_sample(centre: ArrayT, sigma: float, noise: ArrayT) -> ArrayT:
     """a = clip(c + σ ε, −1, 1); numpy or torch in, same out (σ cast to the input's float32 first)."""
     if isinstance(centre, torch.Tensor):
-        return torch.clamp(centre + np.float32(sigma) * noise, -1.0, 1.0)
+        return torch.clamp(centre + float(np.float32(sigma)) * noise, -1.0, 1.0)
     return np.clip(centre + np.float32(sigma) * noise, -1.0, 1.0)
 
 

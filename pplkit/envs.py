@@ -19,7 +19,7 @@ import dataclasses
 import difflib
 import json
 from functools import lru_cache
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -181,9 +181,11 @@ def make_metaworld_env(
     if not is_metaworld_task(task):
         describe_env(task)  # raises with close matches
     try:
-        return metaworld.make_mt_envs(task, seed=seed, max_episode_steps=max_episode_steps, **kwargs)
+        env = metaworld.make_mt_envs(task, seed=seed, max_episode_steps=max_episode_steps, **kwargs)
     except TypeError as exc:
         raise PplkitError(f"bad keyword argument for Meta-World task {task!r}: {exc}") from exc
+    # one task name gives one env (a list of names would give a vector env)
+    return cast(gym.Env, env)
 
 
 def make_env(
@@ -246,6 +248,13 @@ def make_env(
         env.action_space.seed(desc.seed)
     check_spaces(env, desc.env_id)
     return env
+
+
+def action_box(space: gym.Space) -> gym.spaces.Box:
+    """``space`` as the flat ``Box`` pplkit's actions live in; refused if it is not one."""
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise PplkitError(f"action space {space} is not a flat Box", "pplkit records continuous Box action spaces")
+    return space
 
 
 def check_spaces(env: gym.Env, name: str) -> None:

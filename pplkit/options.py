@@ -90,6 +90,7 @@ def _range_text(info: OptionInfo) -> str:
     if info.low == 0 and info.low_open and info.high is None:
         return "positive"
     if info.high is None:
+        assert info.low is not None  # an option declares at least one bound to be called here
         return f"{'>' if info.low_open else '≥'} {_num(info.low)}"
     if info.low is None:
         return f"{'<' if info.high_open else '≤'} {_num(info.high)}"

@@ -188,7 +188,7 @@ def export_pt(labels: Path | str, out: Path | str, *, rollouts: Path | str | Non
         with atomic_output(out) as tmp:
             if fmt == "npz":
                 with open(tmp, "wb") as handle:
-                    np.savez(handle, **arrays)
+                    np.savez(handle, **arrays)  # type: ignore[arg-type]  # stub: a **kwds key could be allow_pickle
             else:
                 from pplkit.storage.h5 import h5_writer
 

@@ -93,7 +93,8 @@ def dawid_skene(pairs: Sequence[PairVotes], iterations: int = 100, tol: float = 
     t = np.stack([p_hat, 1.0 - p_hat], axis=1)  # (M, 2): P(class k) per pair, k = 0 (a better), 1 (b better)
     for _ in range(iterations):
         conf = np.full((len(annotators), 2, 3), 0.5)  # add-0.5 smoothing
-        np.add.at(conf, (rows[:, 1], slice(None), rows[:, 2]), t[rows[:, 0]])
+        # why the ignore below: numpy stub takes no slice inside an index tuple
+        np.add.at(conf, (rows[:, 1], slice(None), rows[:, 2]), t[rows[:, 0]])  # type: ignore[arg-type]
         conf /= conf.sum(axis=2, keepdims=True)
         prior = (t.sum(axis=0) + 0.5) / (len(pairs) + 1.0)
         log_t = np.tile(np.log(prior), (len(pairs), 1))

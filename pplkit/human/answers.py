@@ -190,8 +190,9 @@ def ranked_list_arrays(lists: Sequence[Sequence[Sequence[Segment]]], segments: l
     rank = [r for lst in lists for r, group in enumerate(lst) for _ in group]
     length = np.array([sum(len(g) for g in lst) for lst in lists], dtype=np.int32)
     offset = (np.cumsum(length, dtype=np.int64) - length).astype(np.int64)
-    arrays = {"ranked_lists/segment": np.array(flat, dtype=np.int64), "ranked_lists/rank": np.array(rank, dtype=np.int32),
-              "ranked_lists/offset": offset, "ranked_lists/length": length}
+    arrays: dict[str, np.ndarray] = {"ranked_lists/segment": np.array(flat, dtype=np.int64),
+                                     "ranked_lists/rank": np.array(rank, dtype=np.int32),
+                                     "ranked_lists/offset": offset, "ranked_lists/length": length}
     if comparisons is not None:
         if len(comparisons) != len(lists):
             raise ValueError(f"{len(comparisons)} comparison counts for {len(lists)} ranked lists")

@@ -370,8 +370,12 @@ def read_csv(source: Path | str, annotator: str | None = None) -> RawLabels:
         raise PplkitError(f"{source}: the pair columns match {found} of the layouts",
                           "give either episode_a,start_a,episode_b,start_b,length or step_a,step_b,length or pair")
     layout = layouts[0]
-    cols = {c: [] for c in CSV_LAYOUTS[layout]}  # type: dict[str, list[int]]
-    choice, who, where, wall, resp = [], [], [], [], []
+    cols: dict[str, list[int]] = {c: [] for c in CSV_LAYOUTS[layout]}
+    choice: list[str] = []
+    who: list[str] = []
+    where: list[str] = []
+    wall: list[float] = []
+    resp: list[float] = []
     for i, row in enumerate(rows, start=2):
         at = f"{source} line {i}"
         value = row["label"].strip().lower()

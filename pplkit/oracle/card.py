@@ -75,7 +75,8 @@ def card_text(folder: Path) -> str:
     zoo = load_zoo(folder)
     m = zoo.meta
     # a hand-made or older zoo.json may lack any of these records, or hold something else there
-    cfg, sel, demos, versions = (m.get(k) if isinstance(m.get(k), dict) else {} for k in ("config", "selection", "demos", "versions"))
+    records: list[dict[str, Any]] = [m[k] if isinstance(m.get(k), dict) else {} for k in ("config", "selection", "demos", "versions")]
+    cfg, sel, demos, versions = records
     lines = [f"# Oracle card: SAC on `{zoo.env.env_id}`", "",
              "A policy zoo made by `pplkit oracle train` (stable-baselines3 SAC"
              + (" with demonstrations in the replay buffer" if demos else "") + ")"
@@ -115,7 +116,7 @@ def card_text(folder: Path) -> str:
                if cfg.get("expert_labels") else "")
             + "."
         )
-    ev = m.get("evaluation") if isinstance(m.get("evaluation"), dict) else {}
+    ev: dict[str, Any] = m["evaluation"] if isinstance(m.get("evaluation"), dict) else {}
     lines += [
         "",
         "## Evaluation and selection",

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from pplkit.envs import EnvDescription, make_env
+from pplkit.envs import EnvDescription, action_box, make_env
 from pplkit.errors import PplkitError
 from pplkit.rollout import run_episodes
 
@@ -78,7 +78,8 @@ def scripted_policy(task: str) -> Any:
     if task not in ENV_POLICY_MAP:
         raise PplkitError(f"no scripted policy for {task!r}", "scripted demos exist for Meta-World v3 tasks; "
                           "pass a rollouts file (--demos ROLLOUTS.h5) for other environments")
-    return ENV_POLICY_MAP[task]()
+    policy_class: Any = ENV_POLICY_MAP[task]  # typed as the abstract Policy; each value is a concrete subclass
+    return policy_class()
 
 
 def scripted_action(policy: Any, obs: np.ndarray) -> np.ndarray:
@@ -154,7 +155,8 @@ def collect_scripted_demos(desc: EnvDescription, episodes: int, noise: tuple[flo
     finally:
         env.close()
     succ, sig = stats.successes, sigmas
-    low, high = env.action_space.low, env.action_space.high
+    box = action_box(env.action_space)
+    low, high = box.low, box.high
     demos = Demos(
         observations=np.asarray(obs_l, dtype=np.float32),
         next_observations=np.asarray(next_l, dtype=np.float32),
@@ -187,7 +189,7 @@ def demos_from_rollouts(path: Path | str, desc: EnvDescription) -> Demos:
     nxt[:-1] = obs[1:]
     ends = r.episode_offset + r.episode_length - 1  # the last row of each episode: its final observation
     nxt[ends] = np.asarray(r.final_observation, dtype=np.float32)
-    space = r.action_space
+    space = action_box(r.action_space)
     demos = Demos(
         observations=obs,
         next_observations=nxt,

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -109,7 +109,7 @@ class EvalPool:
 
     def _restart(self, env: gym.Env, i: int) -> np.ndarray:
         if self._snapshots[i] is not None:
-            env.load_checkpoint([self._snapshots[i]])
+            cast(Any, env).load_checkpoint([self._snapshots[i]])  # a Meta-World env method, not Env's
             obs, _ = env.reset()
         else:
             obs, _ = env.reset(seed=self.seed + i)

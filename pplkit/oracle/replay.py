@@ -13,12 +13,13 @@ equals an uninterrupted one.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from pplkit.errors import PplkitError
@@ -186,7 +187,8 @@ class DemoSAC(SAC):
         loss = obs.new_zeros(len(obs))
         if "nll" in self.demo_bc_loss:
             mean, log_std, _ = self.actor.get_action_dist_params(obs)
-            dist = self.actor.action_dist.proba_distribution(mean, log_std)
+            # pplkit's SAC never uses gSDE: its action distribution is the squashed diagonal Gaussian
+            dist = cast(SquashedDiagGaussianDistribution, self.actor.action_dist).proba_distribution(mean, log_std)
             target = act.clamp(-NLL_ACTION_LIMIT, NLL_ACTION_LIMIT)
             loss = loss - dist.log_prob(target) / act.shape[1]
         if "mse" in self.demo_bc_loss:

@@ -73,10 +73,11 @@ def verify_checkpoints(source: Path | str, keys: list[str] | None = None) -> lis
 def raise_for_bad(checks: list[CheckpointCheck]) -> None:
     """Raise :class:`PplkitError` naming the first checkpoint that is missing or does not match zoo.json."""
     for c in checks:
+        policy = f" of policy {c.entry.id!r}" if c.entry is not None else ""
         if c.status == "missing":
-            raise PplkitError(f"checkpoint {c.path} of policy {c.entry.id!r} is missing", "restore the zoo folder")
+            raise PplkitError(f"checkpoint {c.path}{policy} is missing", "restore the zoo folder")
         if c.status == "mismatch":
             raise PplkitError(
-                f"checkpoint {c.path} of policy {c.entry.id!r} has sha256 {c.actual_sha256}, zoo.json says {c.expected_sha256}",
+                f"checkpoint {c.path}{policy} has sha256 {c.actual_sha256}, zoo.json says {c.expected_sha256}",
                 "the file changed after training; restore it from a trusted copy or re-run pplkit oracle train",
             )

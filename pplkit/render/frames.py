@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -89,7 +89,7 @@ class FrameRenderer:
 
         self.env = env
         self.settings = settings
-        base = env.unwrapped
+        base: Any = env.unwrapped  # a MuJoCo env: `model` and `data` are MujocoEnv's, not Env's
         model = base.model
         preset = CAMERA_PRESETS.get(settings.camera)
         self._flip = preset is not None and preset.flip_rows
@@ -111,7 +111,7 @@ class FrameRenderer:
 
     def render_current(self) -> np.ndarray:
         """The env's current state as ``(size, size, 3)`` uint8."""
-        self._renderer.update_scene(self.env.unwrapped.data, camera=self._camera)
+        self._renderer.update_scene(cast(Any, self.env.unwrapped).data, camera=self._camera)
         frame = self._renderer.render()
         return np.ascontiguousarray(frame[::-1]) if self._flip else frame.copy()
 

@@ -10,7 +10,7 @@ pixels :func:`pplkit.render.rollouts.render_rollouts` renders later from the sto
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -47,7 +47,7 @@ class LiveFrames:
         if sim_state_spec(env) is None:
             raise PplkitError(f"{env.spec.id if env.spec else 'this env'} is not a MuJoCo env: it has nothing to render",
                               "render Meta-World or Gymnasium MuJoCo tasks; drop --render")
-        model_camera(env.unwrapped.model, self.settings.camera, env.spec.id if env.spec else "this env")
+        model_camera(cast(Any, env.unwrapped).model, self.settings.camera, env.spec.id if env.spec else "this env")
 
     def renderer(self, env: gym.Env) -> Callable[[], np.ndarray]:
         """``env``'s current state as ``(size, size, 3) uint8``; a camera the model lacks raises :class:`PplkitError`."""

@@ -30,7 +30,7 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -151,7 +151,7 @@ def _check_env(r: Any, settings: RenderSettings) -> None:
             raise PplkitError(f"the simulator states of these rollouts (sizes {recorded.sizes}) do not fit the model of "
                               f"{r.env.env_id} here ({None if current is None else current.sizes})",
                               f"render with the versions that recorded them (MuJoCo {recorded.mujoco_version})")
-        model_camera(env.unwrapped.model, settings.camera, r.env.env_id)
+        model_camera(cast(Any, env.unwrapped).model, settings.camera, r.env.env_id)
     finally:
         env.close()
 

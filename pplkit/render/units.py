@@ -149,7 +149,7 @@ def render_here(job: RenderJob) -> dict[str, np.ndarray]:
         # One read of the rows this episode needs (states, observations), then restore them in order.
         states = np.asarray(r.sim_state[first:last + 1], dtype=np.float64)
         observations = np.asarray(r.observations[first:last + 1])
-        reset = seed
+        reset: int | None = seed  # the first restore resets the env with its seed, the rest do not
         for row in rows:
             j = int(row) - first
             restore_step(env, spec, states[j], observations[j], int(row) - lo, reset_seed=reset)
@@ -163,7 +163,7 @@ def render_here(job: RenderJob) -> dict[str, np.ndarray]:
             env.step(np.asarray(r.actions[hi - 1]))
             final[e] = renderer.render_current()
     return {"image": image, "step_index": step_index, "final_image": final,
-            "episodes": np.asarray(job.episodes, np.int64), "seconds": np.float64(time.perf_counter() - t0)}
+            "episodes": np.asarray(job.episodes, np.int64), "seconds": np.asarray(time.perf_counter() - t0)}
 
 
 def _init_worker() -> None:

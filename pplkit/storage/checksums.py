@@ -65,7 +65,7 @@ class ArrayHasher:
             raise ValueError(f"block of shape {block.shape} does not fit an array of shape {self.shape}")
         data = np.ascontiguousarray(block, dtype=self.dtype).reshape(-1).view(np.uint8)
         if data.size:
-            self._digest.update(data)
+            self._digest.update(data.data)
         self.rows += int(block.shape[0])
 
     def hexdigest(self) -> str:

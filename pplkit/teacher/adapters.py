@@ -66,7 +66,7 @@ def fragment_pairs_to_segments(fragment_pairs: Sequence[Any]) -> SegmentPairs:
 def _gatherer_class() -> type:
     from imitation.algorithms.preference_comparisons import PreferenceGatherer
 
-    class PplkitGatherer(PreferenceGatherer):  # type: ignore[misc, valid-type]
+    class PplkitGatherer(PreferenceGatherer):
         """imitation's ``PreferenceGatherer`` answered by a :class:`pplkit.teacher.Teacher`."""
 
         def __init__(self, teacher: Teacher, behaviour: BehaviourPolicy | None = None, probabilities: bool = False,

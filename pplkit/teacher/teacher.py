@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 
@@ -88,6 +88,12 @@ class TeacherAnswer:
         return int(len(self.keep))
 
 
+@overload
+def _spread(kept: np.ndarray, values: np.ndarray, dtype: Any, fill: Any) -> np.ndarray: ...
+@overload
+def _spread(kept: np.ndarray, values: None, dtype: Any, fill: Any) -> None: ...
+@overload
+def _spread(kept: np.ndarray, values: np.ndarray | None, dtype: Any, fill: Any) -> np.ndarray | None: ...
 def _spread(kept: np.ndarray, values: np.ndarray | None, dtype: Any, fill: Any) -> np.ndarray | None:
     """Values of the kept pairs placed back among all M pairs (``fill`` elsewhere)."""
     if values is None:
