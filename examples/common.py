@@ -60,6 +60,44 @@ class Protocol:
     eval_episodes: int  # evaluation episodes at each evaluation
 
 
+@dataclasses.dataclass
+class RunArgs:
+    """The options every example shares: the dataset, the training length, evaluation, output.
+
+    Each example's ``Args`` subclasses this (or :class:`PreferenceArgs`) and adds its method's own
+    options; a field redeclared there (``lr``) takes the example's default.
+    """
+
+    dataset: str
+    steps: int = 10_000
+    batch_size: int = 64
+    lr: float = 1e-4
+    protocol: str = ""  # a preset of common.PROTOCOLS (paper, cpu); options given win
+    hidden: int = 256
+    holdout: float = 0.05  # share of segments (dense) or pairs (sparse) held out for the accuracy
+    heldout_pairs: int = 2048  # held-out pairs scored at each evaluation (a fixed random subset)
+    eval_every: int = 0  # evaluate (and checkpoint) every N steps; 0 = at the end only
+    eval_episodes: int = 10
+    eval_envs: int = 10  # evaluation environments stepped side by side
+    out: str = ""  # folder for checkpoints and metrics.jsonl (nothing written without it)
+    seed: int = 0
+    lazy: bool = False
+    threads: int = 1
+    log_every: int = 1000
+
+
+@dataclasses.dataclass
+class PreferenceArgs(RunArgs):
+    """The options CPL and PPL share: the policy's temperature and bias, and the cloning phase."""
+
+    alpha: float = 0.1  # temperature of A* = α log π*
+    bias: float = 0.5  # conservative bias λ on the dis-preferred segment, as in CPL (1 = plain Bradley–Terry)
+    bc: bool = False  # behaviour cloning only: ignore the preferences
+    bc_steps: int = -1  # cloning steps before the preference loss (-1: round(bc_fraction · steps))
+    bc_fraction: float = 0.4  # share of --steps spent cloning all training segments first (CPL's configs: 200k of 500k)
+    lr_warmup: float = 0.05  # linear learning-rate ramp over this share of the preference phase, after the switch
+
+
 # The presets, one table. paper: CPL's released Meta-World configurations (configs/mw_state_*/
 # {cpl,sft,piql}.yaml in CPL's repository: 500k steps of 96 pairs, 200k of them cloning for CPL,
 # a 50k-step reward model for P-IQL, 512-wide layers, evaluation every 5k steps; 50 episodes here

@@ -55,32 +55,12 @@ FIELDS = ("obs", "act")  # the batch fields CPL reads (the loader gathers nothin
 
 
 @dataclasses.dataclass
-class Args:
-    dataset: str
-    steps: int = 10_000
-    batch_size: int = 64
-    lr: float = 1e-4
-    alpha: float = 0.1  # temperature of A* = α log π*
-    bias: float = 0.5  # CPL's conservative bias λ on the dis-preferred segment (1 = plain Bradley–Terry)
+class Args(common.PreferenceArgs):
+    """CPL's options beyond the shared ones (common.RunArgs, common.PreferenceArgs)."""
+
     gamma: float = 1.0  # CPL sums the advantages undiscounted
     bc_weight: float = 0.0  # optional behaviour-cloning regulariser, as in CPL's bc_coeff
-    bc: bool = False  # behaviour cloning only: ignore the preferences
     sft: bool = False  # CPL's SFT: clone all segments for the cloning steps, then the preferred ones only
-    protocol: str = ""  # a preset of common.PROTOCOLS (paper, cpu); options given win
-    bc_steps: int = -1  # cloning steps before the preference loss (-1: round(bc_fraction · steps))
-    bc_fraction: float = 0.4  # share of --steps spent cloning all training segments first (CPL's configs: 200k of 500k)
-    lr_warmup: float = 0.05  # linear learning-rate ramp over this share of the preference phase, after the switch
-    hidden: int = 256
-    holdout: float = 0.05  # share of segments (dense) or pairs (sparse) held out for the accuracy
-    heldout_pairs: int = 2048  # held-out pairs scored at each evaluation (a fixed random subset)
-    eval_every: int = 0  # evaluate (and checkpoint) every N steps; 0 = at the end only
-    eval_episodes: int = 10
-    eval_envs: int = 10  # evaluation environments stepped side by side
-    out: str = ""  # folder for checkpoints and metrics.jsonl (nothing written without it)
-    seed: int = 0
-    lazy: bool = False
-    threads: int = 1
-    log_every: int = 1000
 
 
 def main() -> None:

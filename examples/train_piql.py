@@ -61,10 +61,9 @@ FIELDS = ("obs", "act")  # the batch fields P-IQL reads
 
 
 @dataclasses.dataclass
-class Args:
-    dataset: str
-    steps: int = 10_000
-    batch_size: int = 64
+class Args(common.RunArgs):
+    """P-IQL's options beyond the shared ones (common.RunArgs)."""
+
     lr: float = 3e-4
     gamma: float = 0.99
     expectile: float = 0.7  # τ of the value's expectile regression
@@ -73,18 +72,6 @@ class Args:
     tau: float = 0.005  # Polyak rate of the target critics
     critics: int = 2  # ensemble of Q networks (min over them for the targets)
     reward_steps: int = -1  # steps that fit the reward model, frozen afterwards (-1: a tenth of --steps, CPL's share)
-    protocol: str = ""  # a preset of common.PROTOCOLS (paper, cpu); options given win
-    hidden: int = 256
-    holdout: float = 0.05  # share of segments (dense) or pairs (sparse) held out for the accuracy
-    heldout_pairs: int = 2048  # held-out pairs scored at each evaluation (a fixed random subset)
-    eval_every: int = 0  # evaluate (and checkpoint) every N steps; 0 = at the end only
-    eval_episodes: int = 10
-    eval_envs: int = 10  # evaluation environments stepped side by side
-    out: str = ""  # folder for checkpoints and metrics.jsonl (nothing written without it)
-    seed: int = 0
-    lazy: bool = False
-    threads: int = 1
-    log_every: int = 1000
 
 
 class Ensemble(nn.Module):
