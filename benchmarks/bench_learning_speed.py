@@ -61,6 +61,7 @@ def example(name: str) -> Any:
 def synthetic_dataset(folder: Path, segments: int) -> Path:
     """A dataset with button-press-v3's spaces, 64-step segments and SAC policy labels (no simulator needed)."""
     from pplkit.export import export_hdf5
+    from pplkit.export.config import ExportConfig
     from pplkit.storage.labels import write_labels
     from pplkit.storage.rollouts import write_rollouts
     from tests.fixtures_dataset import synthetic_labels, synthetic_rollouts
@@ -70,7 +71,7 @@ def synthetic_dataset(folder: Path, segments: int) -> Path:
     provenance = {"rollouts": {"path": str(folder / "rollouts.h5"), "content_sha256": rsha}}
     write_labels(folder / "labels.h5", synthetic_labels(r, length=64, n_segments=segments, pairing="dense",
                                                         provenance=provenance))
-    export_hdf5(folder / "labels.h5", folder / "dataset.h5")
+    export_hdf5(ExportConfig(), folder / "labels.h5", folder / "dataset.h5")
     return folder / "dataset.h5"
 
 

@@ -80,6 +80,7 @@ def timeit(fn: Callable[[], object], reps: int) -> float:
 def build(folder: Path, episodes: int, segments: int) -> tuple[Path, object, object]:
     """Synthetic rollouts + labels written and exported; returns (dataset path, rollouts, labels)."""
     from pplkit.export import export_hdf5
+    from pplkit.export.config import ExportConfig
     from pplkit.storage.labels import write_labels
     from pplkit.storage.rollouts import write_rollouts
     from tests.fixtures_dataset import synthetic_labels, synthetic_rollouts
@@ -89,7 +90,7 @@ def build(folder: Path, episodes: int, segments: int) -> tuple[Path, object, obj
     provenance = {"rollouts": {"path": str(folder / "rollouts.h5"), "content_sha256": rsha}}
     lb = synthetic_labels(r, length=L, n_segments=segments, pairing="sparse", provenance=provenance)
     write_labels(folder / "labels.h5", lb)
-    export_hdf5(folder / "labels.h5", folder / "dataset.h5")
+    export_hdf5(ExportConfig(), folder / "labels.h5", folder / "dataset.h5")
     return folder / "dataset.h5", r, lb
 
 
@@ -117,9 +118,10 @@ def main() -> int:
         t0 = time.perf_counter()
         path, r, lb = build(folder, episodes, segments)
         from pplkit.export import export_hdf5
+        from pplkit.export.config import ExportConfig
 
         gz_path = folder / "dataset-gzip.h5"
-        export_hdf5(folder / "labels.h5", gz_path, compression="gzip")
+        export_hdf5(ExportConfig(compression="gzip"), folder / "labels.h5", gz_path)
         print(f"dataset: {episodes} episodes × 500 steps, {segments} segments of {L}, {lb.n_pairs} pairs, "
               f"obs {r.observations.shape[1]}, act {r.actions.shape[1]}; file {path.stat().st_size / 2**20:.0f} MiB, "
               f"gzip {gz_path.stat().st_size / 2**20:.0f} MiB (built in {time.perf_counter() - t0:.1f} s)")
@@ -168,11 +170,12 @@ def main() -> int:
             minari_note = "minari is not installed (pip install 'pplkit[minari]'): Minari row skipped"
         if minari_note is None:
             from pplkit.export import export_minari
+            from pplkit.export.config import ExportConfig
 
             root = folder / "minari"
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                export_minari(folder / "labels.h5", "bench/load-v0", root=root)
+                export_minari(ExportConfig(), folder / "labels.h5", "bench/load-v0", root=root)
                 os.environ["MINARI_DATASETS_PATH"] = str(root)
                 mds = minari.load_dataset("bench/load-v0")
             seg_episode, seg_start = lb.segment_episode, lb.segment_start
@@ -289,6 +292,7 @@ def images_bench(args: argparse.Namespace) -> int:
 
     import pplkit
     from pplkit.export import export_hdf5
+    from pplkit.export.config import ExportConfig
     from pplkit.storage.images import Frames, write_images
     from pplkit.storage.labels import write_labels
     from pplkit.storage.rollouts import write_rollouts
@@ -311,7 +315,7 @@ def images_bench(args: argparse.Namespace) -> int:
                          "n_episodes": r.n_episodes})
         write_images(folder / "images.h5", frames)
         path = folder / "dataset.h5"
-        export_hdf5(folder / "labels.h5", path, images=folder / "images.h5")
+        export_hdf5(ExportConfig(), folder / "labels.h5", path, images=folder / "images.h5")
         with h5py.File(path, "r") as f:
             frame_bytes = f["frames/image"].id.get_storage_size() / T
             in_ram = f["frames/image"][()]  # the reference's frames, in RAM

@@ -113,7 +113,7 @@ def main() -> None:
     from pplkit.envs import describe_env
     from pplkit.record.recorder import record_rollouts, scripted_behaviour
     from pplkit.render.backend import choose_backend
-    from pplkit.render.frames import RenderSettings
+    from pplkit.render.config import RenderConfig
     from pplkit.render.rollouts import render_rollouts
     from pplkit.render.units import worker_pool
 
@@ -127,7 +127,6 @@ def main() -> None:
         rollouts = folder / "rollouts.h5"
         record_rollouts(desc, scripted_behaviour(desc, sigma=0.3), episodes=args.episodes, seed=0, num_envs=2,
                         out=rollouts)
-        settings = RenderSettings(size=args.size, camera=args.camera, fast=True, backend=backend)
         for _ in range(args.rounds):  # alternating, so that a busier minute of a shared machine hits all three
             with worker_pool(1, backend) as pool:
                 rate, cpu_rate, n, digest = pool.submit(bare_loop, str(rollouts), args.size, args.camera).result()
@@ -136,7 +135,8 @@ def main() -> None:
             for processes in (1, 2):
                 out = folder / f"images-{processes}.h5"
                 cpu0 = _cpu()
-                res = render_rollouts(rollouts, out, settings, processes=processes)
+                res = render_rollouts(RenderConfig(size=args.size, camera=args.camera, quality="fast", backend=backend,
+                                                   processes=processes), rollouts, out)
                 cpu = _cpu() - cpu0
                 runs[processes].append((res.frames_per_s, res.rendered_frames / cpu, res, frames_digest(out)))
 

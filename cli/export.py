@@ -54,9 +54,7 @@ def _print(result: object, rows: dict[str, object]) -> None:
 
 
 def _config(options: dict | None) -> ExportConfig:
-    config = ExportConfig(**options_from_mapping(ExportConfig, options or {}, "the command line", flags=True))
-    config.check()
-    return config
+    return ExportConfig(**options_from_mapping(ExportConfig, options or {}, "the command line", flags=True))
 
 
 @export_app.command("hdf5")
@@ -85,9 +83,8 @@ def hdf5(
     config = _config(options)
     out = _output(out_arg, out_opt)
     with console.status("exporting dataset…"):
-        res = export_hdf5(labels, out, rollouts=rollouts, reference_episodes=config.reference_episodes,
-                          reference_seed=config.reference_seed, compression=config.compression, oracle=oracle,
-                          oracle_policy=oracle_policy, images=images)
+        res = export_hdf5(config, labels, out, rollouts=rollouts, oracle=oracle, oracle_policy=oracle_policy,
+                          images=images)
     _print(res, {"pairs": res.pairs, "segments": res.segments, "steps": res.details["steps"],
                  "episodes": res.details["episodes"], "frames": res.details["frames"], "ref_min_score": res.details["ref_min_score"],
                  "ref_max_score": res.details["ref_max_score"], "content_sha256": res.details["content_sha256"]})
@@ -121,9 +118,8 @@ def minari(
     config = _config(options)
     jpeg = config.minari_jpeg
     with console.status("exporting Minari dataset…"):
-        res = export_minari(labels, dataset_id, root=root, rollouts=rollouts, force=force,
-                            reference_episodes=config.reference_episodes, reference_seed=config.reference_seed,
-                            oracle=oracle, oracle_policy=oracle_policy, images=images, jpeg=jpeg)
+        res = export_minari(config, labels, dataset_id, root=root, rollouts=rollouts, force=force,
+                            oracle=oracle, oracle_policy=oracle_policy, images=images)
     images_text = "—" if res.details["images"] is None else "{}×{} (Dict observations state, image; {})".format(
         *res.details["images"], "JPEG" if jpeg else "raw")
     _print(res, {"dataset id": dataset_id, "episodes": res.details["episodes"], "images": images_text, "pairs": res.pairs,
@@ -156,7 +152,7 @@ def cpl(
     config = _config(options)
     layout = config.cpl_layout
     out = _output(out_arg, out_opt)
-    res = export_cpl(labels, out, rollouts=rollouts, layout=layout, compress=config.cpl_compress, images=images)
+    res = export_cpl(config, labels, out, rollouts=rollouts, images=images)
     images_text = "—" if res.details["images"] is None else "{}×{} (obs N, L, 3, H, W)".format(*res.details["images"])
     _print(res, {"layout": layout, "images": images_text, "segments written": res.details["segments_written"],
                  "pairs": res.pairs,
@@ -185,7 +181,7 @@ def pt(
     from pplkit.export.pt import export_pt
 
     out = _output(out_arg, out_opt)
-    res = export_pt(labels, out, rollouts=rollouts, label_dir=label_dir)
+    res = export_pt(ExportConfig(), labels, out, rollouts=rollouts, label_dir=label_dir)
     d = res.details
     _print(res, {"pairs": res.pairs, "file format": d["file_format"], "keys": ", ".join(d["keys"]),
                  "PT label files": f"{d['label_dir']}: {d['pt_pairs']} pairs (PT flags --num_query {d['pt_pairs']} "

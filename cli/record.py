@@ -57,7 +57,6 @@ def record(
             raise PplkitError("--render needs the simulator states (--no-sim-state drops them)", "drop --no-sim-state")
         given = {"size": render, "camera": camera}
         render_config = RenderConfig(**options_from_mapping(RenderConfig, given, "--render / --camera"))
-        render_config.check()
         frames = LiveFrames(render_config.settings())
     refuse_overlap({"--out": [out, journal_dir(out)]}, {"the zoo it records": zoo_inputs(zoo)})
     desc, behaviours, warnings = resolve_behaviours(config, zoo, task)

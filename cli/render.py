@@ -40,8 +40,6 @@ def render(
     Example: pplkit render rollouts.h5 --camera cpl --hide-goal --out images.h5   (CPL's image view)
     """
     config = RenderConfig(**options_from_mapping(RenderConfig, options or {}, "the command line", flags=True))
-    config.check()
-    settings = config.settings()
     if resume and not journal_dir(out).exists():
         err_console.print(f"no journal of an interrupted render of {out}: rendering from the start")
     on_interrupt(f"finished units are kept in {journal_dir(out)}", resume_argv())
@@ -59,8 +57,7 @@ def render(
         bar.update(task, completed=p.frames_done, total=p.frames_total, rate=rate)
 
     try:
-        result = render_rollouts(rollouts, out, settings, labels_path=labels, processes=config.processes, resume=resume,
-                                 progress=on_progress)
+        result = render_rollouts(config, rollouts, out, labels_path=labels, resume=resume, progress=on_progress)
     finally:
         if started:
             bar.stop()

@@ -28,6 +28,7 @@ from typing import Any
 from pplkit.errors import PplkitError
 
 _KEY = "pplkit_option"
+C = typing.TypeVar("C")
 # numpy's seeds (``np.random.default_rng``, ``SeedSequence`` entropy of one word, SB3's
 # ``set_random_seed``) are 32-bit: a seed is an integer in [0, 2**32 − 1].
 SEED_MAX = 2**32 - 1
@@ -298,6 +299,19 @@ def options_from_mapping(cls: type, data: Mapping[str, Any], where: str = "", *,
     return out
 
 
+def config_from_mapping(cls: type[C], data: Mapping[str, Any], where: str = "", *, help_hint: str = "",
+                        flags: bool = False) -> C:
+    """The config ``cls`` built from ``data``: :func:`options_from_mapping`, then ``cls(**options)``.
+
+    Building a :class:`CheckedConfig` runs its cross-field rules; a refusal from them names
+    ``where`` too, as the range checks do."""
+    options = options_from_mapping(cls, data, where, help_hint=help_hint, flags=flags)
+    try:
+        return cls(**options)
+    except PplkitError as exc:
+        raise PplkitError(exc.what + (f" ({where})" if where and where not in exc.what else ""), exc.hint) from exc
+
+
 def check_options(config: Any, where: str = "", *, keys: bool = False) -> None:
     """Refuse a built config whose declared options are out of range (the Python API's path, files read
     into dataclasses); ``where`` names the source in the message, ``keys`` names fields as a JSON file
@@ -331,5 +345,5 @@ class CheckedConfig:
         """The rules that tie fields together; raise :class:`PplkitError` (none by default)."""
 
 
-__all__ = ["INT_MAX", "INT_MIN", "SEED_HINT", "SEED_MAX",
-           "CheckedConfig", "OptionField", "OptionInfo", "check_options", "option", "option_fields", "options_from_mapping"]
+__all__ = ["INT_MAX", "INT_MIN", "SEED_HINT", "SEED_MAX", "CheckedConfig", "OptionField", "OptionInfo",
+           "check_options", "config_from_mapping", "option", "option_fields", "options_from_mapping"]

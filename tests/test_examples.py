@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from pplkit.export import export_hdf5
+from pplkit.export.config import ExportConfig
 from tests.fixtures_dataset import write_dataset_files
 
 pytestmark = pytest.mark.slow  # trains the example algorithms
@@ -27,9 +28,9 @@ def dataset(tmp_path_factory):
     # the fixture's oracle episodes are stochastic (kind sac): the oracle reference is recorded in the env
     ckpt = folder / "oracle.zip"
     SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8, 8]}, seed=0, device="cpu").save(ckpt)
-    export_hdf5(files.labels_path, folder / "dataset.h5", oracle=ckpt)
+    export_hdf5(ExportConfig(), files.labels_path, folder / "dataset.h5", oracle=ckpt)
     bare = write_dataset_files(folder / "bare", policy_labels=False)
-    export_hdf5(bare.labels_path, folder / "bare.h5")
+    export_hdf5(ExportConfig(), bare.labels_path, folder / "bare.h5")
     return folder
 
 
@@ -85,7 +86,7 @@ def test_split_pairs_share_no_segment(tmp_path):
     common = load_example("common")
     for pairing, n_segments in (("sparse", 40), ("dense", 40)):
         files = write_dataset_files(tmp_path / pairing, length=8, n_segments=n_segments, pairing=pairing)
-        export_hdf5(files.labels_path, tmp_path / pairing / "dataset.h5")
+        export_hdf5(ExportConfig(), files.labels_path, tmp_path / pairing / "dataset.h5")
         train, heldout = common.split_pairs(tmp_path / pairing / "dataset.h5", 0.2, seed=0)
         a, b = files.labels.pair_a, files.labels.pair_b
         assert len(train) and len(heldout)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from pplkit.export import export_hdf5
+from pplkit.export.config import ExportConfig
 from tests.fixtures_dataset import write_dataset_files
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,9 +32,9 @@ def load_example(name: str):
 def datasets(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("examples-input")
     files = write_dataset_files(folder / "labelled", length=8, n_segments=16)
-    export_hdf5(files.labels_path, folder / "dataset.h5")
+    export_hdf5(ExportConfig(), files.labels_path, folder / "dataset.h5")
     bare = write_dataset_files(folder / "bare", policy_labels=False)
-    export_hdf5(bare.labels_path, folder / "bare.h5")
+    export_hdf5(ExportConfig(), bare.labels_path, folder / "bare.h5")
     return folder
 
 

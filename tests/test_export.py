@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 from pplkit.cli.app import app
 from pplkit.errors import PplkitError
 from pplkit.export import export_cpl, export_hdf5, export_pt, load_source
+from pplkit.export.config import ExportConfig
 from pplkit.export.source import next_observations
 from pplkit.storage.checksums import file_sha256
 from pplkit.storage.labels import read_labels
@@ -88,7 +89,7 @@ def test_schema_doc_example_reads_the_export(files, tmp_path, capsys):
     from tests.test_schema_doc import example_code
 
     out = tmp_path / "dataset.h5"
-    export_hdf5(files.labels_path, out)
+    export_hdf5(ExportConfig(), files.labels_path, out)
     exec(compile(example_code().replace('"dataset.h5"', repr(str(out))), "SCHEMA.md", "exec"), {})
     text = capsys.readouterr().out
     assert f"dataset episode 0: {files.rollouts.episode_length[0]} steps by random" in text
@@ -96,8 +97,8 @@ def test_schema_doc_example_reads_the_export(files, tmp_path, capsys):
 
 
 def test_export_is_reproducible_and_compression_is_transparent(files, tmp_path):
-    a = export_hdf5(files.labels_path, tmp_path / "a.h5")
-    b = export_hdf5(files.labels_path, tmp_path / "b.h5", compression="gzip")
+    a = export_hdf5(ExportConfig(), files.labels_path, tmp_path / "a.h5")
+    b = export_hdf5(ExportConfig(compression="gzip"), files.labels_path, tmp_path / "b.h5")
     assert a.details["content_sha256"] == b.details["content_sha256"]
 
 
@@ -174,7 +175,7 @@ def test_missing_oracle_checkpoint_is_a_note_by_default_and_an_error_when_asked(
     files = write_dataset_files(tmp_path / "data", policies=(0, 1, 0, 1, 0, 1),
                                 provenance_extra={"oracle": {"id": "gone", "path": str(tmp_path / "none.zip")}})
     out = tmp_path / "dataset.h5"
-    export_hdf5(files.labels_path, out)
+    export_hdf5(ExportConfig(), files.labels_path, out)
     with h5py.File(out, "r") as f:
         ref = json.loads(f.attrs["reference_scores"])
     assert ref["ref_max_score"] is None and ref["oracle"] is None and "no oracle was given" in ref["notes"][0]
@@ -322,7 +323,7 @@ def test_cpl_pairs_layout_reproduces_our_labels(tmp_path, pairing):
 
 def test_cpl_segments_layout_has_every_segment_once_with_raw_scores(files, tmp_path):
     out = tmp_path / "cpl.npz"
-    export_cpl(files.labels_path, out, layout="segments", compress=True)
+    export_cpl(ExportConfig(cpl_layout="segments", cpl_compress=True), files.labels_path, out)
     lb = files.labels
     with np.load(out, allow_pickle=False) as z:
         assert "label" not in z.files
@@ -390,7 +391,7 @@ def test_pt_start_indices_are_rows_of_d4rl_qlearning_dataset_and_pt_label_files_
     # segments ending at a time-limited episode's last step: d4rl drops that step
     files = write_dataset_files(tmp_path / "data", n_segments=40)
     dataset_h5 = tmp_path / "dataset.h5"
-    export_hdf5(files.labels_path, dataset_h5)
+    export_hdf5(ExportConfig(), files.labels_path, dataset_h5)
     q = qlearning_dataset(pplkit.load(dataset_h5).transitions())
     out = tmp_path / "queries.npz"
     (tmp_path / "human_label").mkdir()
@@ -546,7 +547,7 @@ def test_minari_env_spec_for_metaworld_is_json_with_a_string_entry_point():
 
 def test_library_errors_are_pplkit_errors(files, tmp_path):
     with pytest.raises(PplkitError):
-        export_pt(files.labels_path, tmp_path / "q.txt")
+        export_pt(ExportConfig(), files.labels_path, tmp_path / "q.txt")
     os.remove(files.rollouts_path)
     with pytest.raises(PplkitError, match="is missing"):
         load_source(files.labels_path)
@@ -554,13 +555,13 @@ def test_library_errors_are_pplkit_errors(files, tmp_path):
 
 def test_a_dataset_file_is_a_source_too(files, tmp_path):
     ds = tmp_path / "dataset.h5"
-    export_hdf5(files.labels_path, ds)
+    export_hdf5(ExportConfig(), files.labels_path, ds)
     os.remove(files.rollouts_path)  # self-contained: the rollouts are no longer needed
-    export_cpl(ds, tmp_path / "a.npz")
-    export_pt(ds, tmp_path / "q.npz")
+    export_cpl(ExportConfig(), ds, tmp_path / "a.npz")
+    export_pt(ExportConfig(), ds, tmp_path / "q.npz")
     with np.load(tmp_path / "a.npz", allow_pickle=False) as z:
         np.testing.assert_array_equal(1.0 - cpl_label(z["label"]), files.labels.label)
-    again = export_hdf5(ds, tmp_path / "again.h5")  # re-export keeps the stored reference scores
+    again = export_hdf5(ExportConfig(), ds, tmp_path / "again.h5")  # re-export keeps the stored reference scores
     with h5py.File(ds, "r") as f, h5py.File(tmp_path / "again.h5", "r") as g:
         assert f.attrs["reference_scores"] == g.attrs["reference_scores"]
         assert f.attrs["content_sha256"] == g.attrs["content_sha256"] == again.details["content_sha256"]
@@ -574,7 +575,7 @@ def test_a_dataset_file_is_a_source_too(files, tmp_path):
         f.attrs["reference_scores"] = json.dumps({k: v for k, v in ref.items() if k != "num_episodes"})
         del f.attrs["label_definitions"]
     assert pplkit.load(ds).label_definitions == 1
-    export_hdf5(ds, tmp_path / "renewed.h5")
+    export_hdf5(ExportConfig(), ds, tmp_path / "renewed.h5")
     with h5py.File(tmp_path / "renewed.h5", "r") as g:
         assert json.loads(g.attrs["reference_scores"]) == ref
         assert g.attrs["label_definitions"] == 1  # the labels were not remade: they keep their definitions
@@ -636,7 +637,7 @@ def test_hdf5_export_carries_the_score_parts(files, tmp_path):
 
     write_labels(with_parts, dataclasses.replace(lb, score_parts=parts))
     out = tmp_path / "dataset.h5"
-    export_hdf5(with_parts, out)
+    export_hdf5(ExportConfig(), with_parts, out)
     assert validate_file(out).ok, validate_file(out).problems
     with h5py.File(out, "r") as f:
         assert sorted(k for k in f["score_parts"]) == sorted(parts)

@@ -29,6 +29,7 @@ import pplkit
 from pplkit.cli.app import app
 from pplkit.errors import DatasetFileError, PplkitError
 from pplkit.export import export_hdf5, load_source
+from pplkit.export.config import ExportConfig
 from pplkit.storage.validate import validate_file
 from tests.fixtures_dataset import write_dataset_files
 from tests.reliability_figures import record_cases
@@ -61,7 +62,7 @@ def _figures(pristine, tmp_path_factory):
 def pristine(tmp_path_factory):
     folder = tmp_path_factory.mktemp("fuzz-cli")
     made = write_dataset_files(folder, lengths=(24, 16, 30, 20), length=6, n_segments=10)
-    export_hdf5(made.labels_path, folder / "dataset.h5")
+    export_hdf5(ExportConfig(), made.labels_path, folder / "dataset.h5")
     return folder
 
 

@@ -33,6 +33,7 @@ import pplkit
 from pplkit.cli.app import app
 from pplkit.errors import DatasetFileError, PplkitError
 from pplkit.export import export_hdf5, load_source
+from pplkit.export.config import ExportConfig
 from pplkit.record.journal import Journal
 from pplkit.storage.labels import read_labels
 from pplkit.storage.rollouts import read_rollouts
@@ -131,7 +132,7 @@ class Payload:
 def files(tmp_path_factory):
     folder = tmp_path_factory.mktemp("hostile")
     made = write_dataset_files(folder, lengths=(20, 16, 24), length=4, n_segments=8)
-    export_hdf5(made.labels_path, folder / "dataset.h5")
+    export_hdf5(ExportConfig(), made.labels_path, folder / "dataset.h5")
     with h5py.File(folder / "secret.h5", "w") as f:  # data outside the files under test
         for dtype in ("float32", "float64"):
             f[dtype] = np.arange(1000, dtype=dtype) + 0.5
@@ -259,7 +260,7 @@ def test_minari_ids_and_roots_that_escape_are_refused(files, tmp_path, dataset_i
     from pplkit.export.minari import export_minari
 
     with pytest.raises(PplkitError, match=fragment):
-        export_minari(files / "labels.h5", dataset_id, root=work / root_rel)
+        export_minari(ExportConfig(), files / "labels.h5", dataset_id, root=work / root_rel)
 
 
 # --------------------------------------------------------------------------- SB3 checkpoints

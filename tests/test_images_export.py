@@ -14,6 +14,7 @@ import pplkit.storage.views as views
 from pplkit.cli.app import app
 from pplkit.errors import PplkitError
 from pplkit.export import export_cpl, export_hdf5
+from pplkit.export.config import ExportConfig
 from pplkit.storage.h5 import write_h5
 from pplkit.storage.labels import write_labels
 from pplkit.storage.validate import validate_file
@@ -75,19 +76,19 @@ def test_hdf5_export_carries_the_frames_of_an_images_file(files, tmp_path):
 def test_hdf5_export_takes_the_rollouts_own_frames(files, tmp_path):
     own = with_own_frames(files, tmp_path)
     out = tmp_path / "dataset.h5"
-    res = export_hdf5(own.labels_path, out)
+    res = export_hdf5(ExportConfig(), own.labels_path, out)
     assert res.details["frames"] == files.rollouts.n_steps
     with h5py.File(out, "r") as f:
         np.testing.assert_array_equal(f["frames/image"][()], frames_of(np.arange(files.rollouts.n_steps)))
     # and a dataset file is itself a source that keeps its frames
-    again = export_hdf5(out, tmp_path / "again.h5")
+    again = export_hdf5(ExportConfig(), out, tmp_path / "again.h5")
     assert again.details["frames"] == files.rollouts.n_steps
     with h5py.File(tmp_path / "again.h5", "r") as f:
         np.testing.assert_array_equal(f["frames/final_image"][()], synthetic_frames(files).final_image)
 
 
 def test_hdf5_export_without_frames_has_none(files, tmp_path):
-    res = export_hdf5(files.labels_path, tmp_path / "plain.h5")
+    res = export_hdf5(ExportConfig(), files.labels_path, tmp_path / "plain.h5")
     assert res.details["frames"] == 0
     with h5py.File(tmp_path / "plain.h5", "r") as f:
         assert "frames" not in f and "render" not in f.attrs
@@ -98,7 +99,7 @@ def test_hdf5_export_of_frames_of_the_segments_only(files, tmp_path):
     assert len(steps) < files.rollouts.n_steps  # the fixture leaves steps unlabelled
     write_synthetic_images(tmp_path / "images.h5", files, steps, final=False)
     out = tmp_path / "dataset.h5"
-    export_hdf5(files.labels_path, out, images=tmp_path / "images.h5")
+    export_hdf5(ExportConfig(), files.labels_path, out, images=tmp_path / "images.h5")
     with h5py.File(out, "r") as f:
         np.testing.assert_array_equal(f["frames/step_index"][()], steps)
         assert "frames/final_image" not in f
@@ -113,7 +114,7 @@ def test_images_of_other_rollouts_are_refused(files, tmp_path):
                      files.rollouts_sha256[:12], "pplkit render")
     assert not out.exists()
     with pytest.raises(PplkitError, match="was rendered from rollouts"):
-        export_cpl(files.labels_path, tmp_path / "cpl.npz", images=images)
+        export_cpl(ExportConfig(), files.labels_path, tmp_path / "cpl.npz", images=images)
     assert not (tmp_path / "cpl.npz").exists()
 
 
@@ -155,7 +156,7 @@ def test_frames_are_copied_block_by_block(files, tmp_path, monkeypatch):
         return out
 
     monkeypatch.setattr(views.DiskArray, "_read", spy)
-    export_hdf5(files.labels_path, tmp_path / "dataset.h5", images=images)
+    export_hdf5(ExportConfig(), files.labels_path, tmp_path / "dataset.h5", images=images)
     assert reads and max(reads) <= 5 and sum(reads) == files.rollouts.n_steps
     with h5py.File(tmp_path / "dataset.h5", "r") as f:
         np.testing.assert_array_equal(f["frames/image"][()], frames.image)
@@ -171,7 +172,7 @@ def test_cpl_export_with_images_matches_cpls_image_datasets(files, tmp_path, mon
     monkeypatch.setattr(cpl, "IMAGE_BLOCK_SEGMENTS", 5)  # several blocks, the last one short
     write_synthetic_images(tmp_path / "images.h5", files, segment_steps(files), final=False)
     plain = tmp_path / "plain.npz"
-    export_cpl(files.labels_path, plain, layout=layout)
+    export_cpl(ExportConfig(cpl_layout=layout), files.labels_path, plain)
     out = tmp_path / "cpl_img.npz"
     result = run_cli("export", "cpl", files.labels_path, "--out", out, "--layout", layout, "--images", tmp_path / "images.h5")
     assert result.exit_code == 0, result.output
@@ -290,14 +291,14 @@ def test_cpl_image_npz_write_error_is_one_line_and_leaves_nothing(files, tmp_pat
 def test_a_dataset_source_takes_the_images_of_its_rollouts(files, tmp_path):
     """Re-exporting a dataset file: the images file must be of the rollouts its labels' provenance names."""
     plain = tmp_path / "plain.h5"
-    export_hdf5(files.labels_path, plain)
+    export_hdf5(ExportConfig(), files.labels_path, plain)
     frames = write_synthetic_images(tmp_path / "images.h5", files)
-    export_hdf5(plain, tmp_path / "with.h5", images=tmp_path / "images.h5")
+    export_hdf5(ExportConfig(), plain, tmp_path / "with.h5", images=tmp_path / "images.h5")
     with h5py.File(tmp_path / "with.h5", "r") as f:
         np.testing.assert_array_equal(f["frames/image"][()], frames.image)
     write_synthetic_images(tmp_path / "other.h5", files, sha256="ef" * 32)
     with pytest.raises(PplkitError, match="was rendered from rollouts with content checksum efefefefefef"):
-        export_hdf5(plain, tmp_path / "bad.h5", images=tmp_path / "other.h5")
+        export_hdf5(ExportConfig(), plain, tmp_path / "bad.h5", images=tmp_path / "other.h5")
 
 
 def test_info_reports_the_frames_of_images_and_dataset_files(files, tmp_path):

@@ -11,6 +11,7 @@ import pplkit
 from pplkit.cli.app import app
 from pplkit.errors import PplkitError
 from pplkit.export import export_hdf5
+from pplkit.export.config import ExportConfig
 from pplkit.label.contact_sheet import compose, frame_box, pair_frames, sheet_size, write_contact_sheet, zoom_of
 from pplkit.loader import BATCH_KEYS, FIELDS
 from pplkit.storage.h5 import read_arrays, write_h5
@@ -36,9 +37,9 @@ def built(tmp_path_factory):
     files = write_dataset_files(folder / "data", lengths=(300, 280, 90, 260), length=16, n_segments=30)
     write_synthetic_images(folder / "every.h5", files)
     write_synthetic_images(folder / "segments.h5", files, segment_steps(files), final=False)
-    export_hdf5(files.labels_path, folder / "dataset.h5", images=folder / "every.h5")
-    export_hdf5(files.labels_path, folder / "dataset-segments.h5", images=folder / "segments.h5")
-    export_hdf5(files.labels_path, folder / "plain.h5")
+    export_hdf5(ExportConfig(), files.labels_path, folder / "dataset.h5", images=folder / "every.h5")
+    export_hdf5(ExportConfig(), files.labels_path, folder / "dataset-segments.h5", images=folder / "segments.h5")
+    export_hdf5(ExportConfig(), files.labels_path, folder / "plain.h5")
     return files, folder
 
 

@@ -15,6 +15,7 @@ import pytest
 
 from benchmarks import bench_learning
 from pplkit.export import export_hdf5
+from pplkit.export.config import ExportConfig
 from tests.fixtures_dataset import write_dataset_files
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,9 +30,9 @@ def dataset_dir(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("grid-datasets")
     files = write_dataset_files(folder / "src", length=8, n_segments=16)
     (folder / "pendulum-homogeneous-dense").mkdir()
-    export_hdf5(files.labels_path, folder / "pendulum-homogeneous-dense" / "dataset.h5")
+    export_hdf5(ExportConfig(), files.labels_path, folder / "pendulum-homogeneous-dense" / "dataset.h5")
     bare = write_dataset_files(folder / "bare", policy_labels=False)
-    export_hdf5(bare.labels_path, folder / "pendulum-heterogeneous-dense.h5")
+    export_hdf5(ExportConfig(), bare.labels_path, folder / "pendulum-heterogeneous-dense.h5")
     return folder
 
 

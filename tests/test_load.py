@@ -12,6 +12,7 @@ import pplkit
 import pplkit.loader
 from pplkit.errors import DatasetFileError, PplkitError
 from pplkit.export import export_hdf5
+from pplkit.export.config import ExportConfig
 from pplkit.loader import BATCH_KEYS, FIELDS, PreferenceDataset
 from pplkit.storage.lazy_arrays import OnDiskArray
 from tests.fixtures_dataset import write_dataset_files
@@ -30,7 +31,7 @@ def exported(tmp_path_factory):
     # the rollouts' oracle episodes are stochastic (kind sac): its reference is recorded in the env
     ckpt = folder / "oracle.zip"
     SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8, 8]}, seed=0, device="cpu").save(ckpt)
-    export_hdf5(files.labels_path, out, oracle=ckpt)
+    export_hdf5(ExportConfig(), files.labels_path, out, oracle=ckpt)
     return files, out
 
 
@@ -126,7 +127,7 @@ def test_uncompressed_exports_are_mapped_and_compressed_ones_are_not(exported, t
     lazy = pplkit.load(path, lazy=True)
     assert set(lazy.mapped_arrays) >= {"steps/observations", "steps/actions", "steps/rewards", "policy_labels/log_prob"}
     assert pplkit.load(path).mapped_arrays == []
-    export_hdf5(files.labels_path, tmp_path / "gz.h5", compression="gzip")
+    export_hdf5(ExportConfig(compression="gzip"), files.labels_path, tmp_path / "gz.h5")
     assert pplkit.load(tmp_path / "gz.h5", lazy=True).mapped_arrays == []
 
 
@@ -322,7 +323,7 @@ def test_episodes_policies_spaces_env_and_provenance(exported):
 
 def test_dataset_without_policy_labels_has_no_policy_label_keys(tmp_path):
     files = write_dataset_files(tmp_path / "d", policy_labels=False)
-    export_hdf5(files.labels_path, tmp_path / "ds.h5")
+    export_hdf5(ExportConfig(), files.labels_path, tmp_path / "ds.h5")
     ds = pplkit.load(tmp_path / "ds.h5", lazy=True)
     batch = ds.sample(3, 0)
     assert not ds.has_policy_labels and ds.policy_label_mode is None and "log_prob_a" not in batch
@@ -377,7 +378,7 @@ def test_load_is_the_package_function_and_errors_are_pplkit_errors(exported):
 def test_lazy_reads_of_a_compressed_export_equal_in_ram(exported, tmp_path):
     files, _ = exported
     path = tmp_path / "gzip.h5"
-    export_hdf5(files.labels_path, path, compression="lzf")
+    export_hdf5(ExportConfig(compression="lzf"), files.labels_path, path)
     with h5py.File(path, "r") as f:
         assert f["steps/observations"].compression == "lzf"
     pairs = np.arange(len(files.labels.pair_a))[::-1]
@@ -391,7 +392,7 @@ def test_fuzzed_files_raise_only_dataset_file_errors(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("fuzz")
     files = write_dataset_files(folder, lengths=(40, 30, 50), length=8, n_segments=10)
-    export_hdf5(files.labels_path, folder / "dataset.h5")
+    export_hdf5(ExportConfig(), files.labels_path, folder / "dataset.h5")
     original = (folder / "dataset.h5").read_bytes()
 
     @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

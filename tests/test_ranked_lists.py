@@ -8,6 +8,7 @@ import pytest
 
 import pplkit
 from pplkit.errors import PplkitError
+from pplkit.export.config import ExportConfig
 from pplkit.label.labeller import LabelConfig, label_rollouts
 from pplkit.label.preferences import TeacherConfig
 from pplkit.label.ranked_lists import (
@@ -145,7 +146,7 @@ def test_the_loader_serves_list_derived_pairs(labelled):
     folder, r = labelled
     lb = read_labels(folder / "lists.h5")
     out = folder / "dataset.h5"
-    export_hdf5(folder / "lists.h5", out)  # references from the rollouts' random and oracle episodes
+    export_hdf5(ExportConfig(), folder / "lists.h5", out)  # references from the rollouts' random and oracle episodes
     with h5py.File(out, "r") as f:
         np.testing.assert_array_equal(f["ranked_lists/segment"][()], lb.human["ranked_lists/segment"])
     ds = pplkit.load(out)

@@ -8,6 +8,7 @@ worker processes of its own, so it runs here through the CLI.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -116,12 +117,12 @@ def test_the_images_file_round_trips_with_its_provenance(files):
 
 
 def test_two_processes_render_the_same_file_as_one(files, render_backend):
-    from pplkit.render.frames import RenderSettings
+    from pplkit.render.config import RenderConfig
     from pplkit.render.rollouts import render_rollouts
 
-    settings = RenderSettings(size=64, camera="corner", backend=render_backend)
-    one = render_rollouts(files / "rollouts.h5", files / "one.h5", settings, processes=1)
-    two = render_rollouts(files / "rollouts.h5", files / "two.h5", settings, processes=2)
+    config = RenderConfig(size=64, camera="corner", backend=render_backend)
+    one = render_rollouts(config, files / "rollouts.h5", files / "one.h5")
+    two = render_rollouts(dataclasses.replace(config, processes=2), files / "rollouts.h5", files / "two.h5")
     assert one.n_units == 3 and one.rendered_frames == two.rendered_frames == 63
     assert one.content_sha256 == two.content_sha256
     with open_h5(files / "images.h5") as f:
@@ -361,12 +362,12 @@ def _elsewhere_executor():
 def test_units_on_an_executor_render_the_same_file_as_worker_processes(files, render_backend):
     """The path `pplkit build --ray` takes: each unit (render_unit) runs where the executor puts it and returns
     its frames; a unit in a process that has not chosen the backend renders in a child process of its own."""
-    from pplkit.render.frames import RenderSettings
+    from pplkit.render.config import RenderConfig
     from pplkit.render.rollouts import render_rollouts
 
-    settings = RenderSettings(size=64, camera="corner", backend=render_backend)
+    config = RenderConfig(size=64, camera="corner", backend=render_backend)
     executor = _elsewhere_executor()
-    result = render_rollouts(files / "rollouts.h5", files / "units.h5", settings, executor=executor)
+    result = render_rollouts(config, files / "rollouts.h5", files / "units.h5", executor=executor)
     assert executor.names and all(name.startswith("render unit ") for name in executor.names)
     assert result.n_units == len(executor.names) == 3 and result.rendered_frames == 63
     with open_h5(files / "images.h5") as f:
@@ -374,13 +375,13 @@ def test_units_on_an_executor_render_the_same_file_as_worker_processes(files, re
 
 
 def test_full_quality_renders_shadows_the_fast_settings_leave_out(files, render_backend, tmp_path):
-    from pplkit.render.frames import RenderSettings
+    from pplkit.render.config import RenderConfig
     from pplkit.render.rollouts import render_rollouts
 
-    fast = render_rollouts(files / "rollouts.h5", tmp_path / "fast.h5", RenderSettings(size=16, backend=render_backend),
+    fast = render_rollouts(RenderConfig(size=16, backend=render_backend), files / "rollouts.h5", tmp_path / "fast.h5",
                            steps=[0, 7])
-    full = render_rollouts(files / "rollouts.h5", tmp_path / "full.h5",
-                           RenderSettings(size=16, fast=False, backend=render_backend), steps=[0, 7])
+    full = render_rollouts(RenderConfig(size=16, quality="full", backend=render_backend), files / "rollouts.h5",
+                           tmp_path / "full.h5", steps=[0, 7])
     a, b = read_images(tmp_path / "fast.h5", lazy=False), read_images(tmp_path / "full.h5", lazy=False)
     assert a.render["fast"] is True and b.render["fast"] is False and a.image.shape == b.image.shape == (2, 16, 16, 3)
     assert not np.array_equal(a.image, b.image) and fast.content_sha256 != full.content_sha256

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from pplkit.envs import describe_env, make_env
+from pplkit.export.config import ExportConfig
 from pplkit.record.sim_state import SimStateSpec, capture, replay_reset, restore_step, sim_state_spec
 
 
@@ -115,7 +116,7 @@ def test_exports_carry_the_states_and_the_loader_leaves_them_on_disk(tmp_path):
     desc = describe_env("HalfCheetah-v5", max_episode_steps=80)
     record_rollouts(desc, random_behaviour(make_env(desc).action_space), episodes=3, out=tmp_path / "r.h5")
     label_rollouts(tmp_path / "r.h5", None, tmp_path / "l.h5", LabelConfig(scores=("reward",), segments=20, segment_length=16))
-    export_hdf5(tmp_path / "l.h5", tmp_path / "d.h5")
+    export_hdf5(ExportConfig(), tmp_path / "l.h5", tmp_path / "d.h5")
     r, exported = read_rollouts(tmp_path / "r.h5"), read_rollouts(tmp_path / "d.h5")
     np.testing.assert_array_equal(exported.sim_state, r.sim_state)
     assert exported.sim_state_spec == r.sim_state_spec

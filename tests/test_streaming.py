@@ -22,6 +22,7 @@ import torch
 import pplkit.storage.h5 as h5
 import pplkit.storage.views as views
 from pplkit.errors import DatasetFileError
+from pplkit.export.config import ExportConfig
 from pplkit.export.hdf5 import export_hdf5
 from pplkit.label.labeller import LabelConfig, ModelOracle, build_labels, label_rollouts
 from pplkit.storage.checksums import ArrayHasher, array_sha256, content_sha256
@@ -221,7 +222,7 @@ def test_export_copies_steps_from_disk_with_the_in_memory_checksum(tmp_path, mon
     monkeypatch.setattr(h5, "STREAMED_IN_MEMORY_MAX_BYTES", 0)  # the direct write path
     monkeypatch.setattr(h5, "WRITE_BLOCK_BYTES", 2048)
     monkeypatch.setattr(views, "SLAB_ROWS", 100)
-    result = export_hdf5(files.labels_path, tmp_path / "d.h5")
+    result = export_hdf5(ExportConfig(), files.labels_path, tmp_path / "d.h5")
     arrays, attrs = read_arrays(tmp_path / "d.h5")
     expected = {**files.labels.to_arrays(), **files.rollouts.to_arrays()}
     for name, value in expected.items():
@@ -230,7 +231,7 @@ def test_export_copies_steps_from_disk_with_the_in_memory_checksum(tmp_path, mon
         {name: array_sha256(a) for name, a in expected.items()})
     assert json.loads(attrs["provenance"])["rollouts"]["content_sha256"] == files.rollouts_sha256
     # a dataset file is a source too: re-exporting it streams its steps out again
-    again = export_hdf5(tmp_path / "d.h5", tmp_path / "d2.h5")
+    again = export_hdf5(ExportConfig(), tmp_path / "d.h5", tmp_path / "d2.h5")
     assert again.details["content_sha256"] == attrs["content_sha256"]
 
 
@@ -239,7 +240,7 @@ def test_export_refuses_rollouts_whose_streamed_checksum_differs(tmp_path):
     with h5py.File(files.rollouts_path, "r+") as f:
         f["steps/observations"][3, 0] += 1.0
     with pytest.raises(DatasetFileError, match="do not match its stored content checksum"):
-        export_hdf5(files.labels_path, tmp_path / "d.h5")
+        export_hdf5(ExportConfig(), files.labels_path, tmp_path / "d.h5")
     assert not (tmp_path / "d.h5").exists()
 
 

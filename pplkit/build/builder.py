@@ -389,12 +389,9 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
             resume = resumable and journal.exists()
             if journal.exists() and not resume:
                 shutil.rmtree(journal)  # a journal of other options (or --force): start over
-            settings = im.settings()
-            say(f"images: {settings.size}×{settings.size} from {settings.camera}, "
+            say(f"images: {im.size}×{im.size} from {im.camera}, "
                 f"{'the labelled segments' if segments else 'every step'} → {images_path}{' (resuming)' if resume else ''}")
-            render_rollouts(rollouts_path, images_path, settings, labels_path=labels_path if segments else None,
-                            processes=im.processes,
-                            resume=resume,
+            render_rollouts(im, rollouts_path, images_path, labels_path=labels_path if segments else None, resume=resume,
                             executor=executor if executor is not None and not executor.in_process else None,
                             progress=progress("images") if progress else None,
                             command=f"pplkit build {recipe.path} (images)")
@@ -422,26 +419,20 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
     def export(resumable: bool) -> None:
         from pplkit.export import export_cpl, export_hdf5, export_minari, export_pt
 
-        frames = {} if images_path is None else {"images": images_path}  # hdf5, cpl and minari carry them
+        cfg, command, zoo_dir, images = export_config, f"pplkit build {recipe.path} (export)", label_zoo_dir, images_path
+        writers: dict[str, Callable[[], object]] = {  # each format's call; every exporter takes the config whole
+            "hdf5": lambda: export_hdf5(cfg, labels_path, targets["hdf5"], rollouts=rollouts_path, oracle=zoo_dir,
+                                        oracle_policy=oracle_key, images=images, command=command),
+            "cpl": lambda: export_cpl(cfg, labels_path, targets["cpl"], rollouts=rollouts_path, images=images),
+            "pt": lambda: export_pt(cfg, labels_path, targets["pt"], rollouts=rollouts_path),
+            "minari": lambda: export_minari(cfg, labels_path, recipe.name, root=targets["minari"], rollouts=rollouts_path,
+                                            force=True, oracle=zoo_dir, oracle_policy=oracle_key, images=images),
+        }
+        if images is not None and "pt" in formats:  # hdf5, cpl and minari carry the frames
+            say(f"warning: Preference-Transformer arrays hold no images: {images_path} is not in {targets['pt']}")
         for fmt in formats:
             say(f"export: {fmt} → {targets[fmt]}")
-            if fmt == "hdf5":
-                export_hdf5(labels_path, targets[fmt], rollouts=rollouts_path,
-                            reference_episodes=export_config.reference_episodes, reference_seed=export_config.reference_seed,
-                            compression=export_config.compression, command=f"pplkit build {recipe.path} (export)",
-                            oracle=label_zoo_dir, oracle_policy=oracle_key, **frames)
-            elif fmt == "cpl":
-                export_cpl(labels_path, targets[fmt], rollouts=rollouts_path, layout=export_config.cpl_layout,
-                           compress=export_config.cpl_compress, **frames)
-            elif fmt == "pt":
-                if frames:
-                    say(f"warning: Preference-Transformer arrays hold no images: {images_path} is not in {targets[fmt]}")
-                export_pt(labels_path, targets[fmt], rollouts=rollouts_path)
-            elif fmt == "minari":
-                export_minari(labels_path, recipe.name, root=targets[fmt], rollouts=rollouts_path, force=True,
-                              reference_episodes=export_config.reference_episodes,
-                              reference_seed=export_config.reference_seed, oracle=label_zoo_dir, oracle_policy=oracle_key,
-                              jpeg=export_config.minari_jpeg, **frames)
+            writers[fmt]()
 
     # the reference scores come from the labels' zoo's oracle (the only checkpoint export may open)
     stages.run("export", _key("export", {**exp, "oracle": oracle_key}, {"labels.h5": labels_sum, "rollouts.h5": rollouts_sum,

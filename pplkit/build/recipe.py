@@ -53,7 +53,7 @@ import tomllib
 from pplkit.data import recipes_dir
 from pplkit.envs import describe_env
 from pplkit.errors import PplkitError
-from pplkit.options import option, options_from_mapping
+from pplkit.options import config_from_mapping, option, options_from_mapping
 from pplkit.storage.paths import check_relative
 
 SECTIONS = ("recipe", "oracle", "record", "refit", "label", "images", "export")
@@ -141,13 +141,13 @@ class Recipe:
         from pplkit.render.config import RenderConfig
 
         options = {"processes": min(DEFAULT_RENDER_PROCESSES, os.cpu_count() or 1), **self.images}
-        return RenderConfig(**options_from_mapping(RenderConfig, options, f"[images] of {self.path}"))
+        return config_from_mapping(RenderConfig, options, f"[images] of {self.path}")
 
     def export_config(self) -> Any:
         """The ``ExportConfig`` of the export stage."""
         from pplkit.export.config import ExportConfig
 
-        return ExportConfig(**options_from_mapping(ExportConfig, self.export, f"[export] of {self.path}"))
+        return config_from_mapping(ExportConfig, self.export, f"[export] of {self.path}")
 
     def label_config(self) -> Any:
         """The ``LabelConfig`` of the label stage."""
@@ -312,7 +312,7 @@ def check_recipe(recipe: Recipe) -> None:
         raise PplkitError(f"[label] segment_length {label.segment_length} of {where} is longer than an episode "
                           f"({horizon} steps{', set by [record] max_episode_steps' if recipe.record.get('max_episode_steps') else ''})",
                           f"use segment_length ≤ {horizon}")
-    recipe.export_config().check()
+    recipe.export_config()  # built = checked
     if recipe.refit:
         recipe.refit_config().check()
     if recipe.images:
@@ -324,11 +324,7 @@ def check_images(recipe: Recipe) -> None:
     from pplkit.envs import is_metaworld_task
 
     where = f"[images] of {recipe.path}"
-    config = recipe.render_config()
-    try:
-        config.check()
-    except PplkitError as exc:
-        raise PplkitError(f"{where}: {exc.what}", exc.hint) from exc
+    recipe.render_config()  # built = checked, refusals name [images]
     if not is_metaworld_task(recipe.env) and recipe.env.split("-")[0] not in MUJOCO_GYM_TASKS:
         raise PplkitError(f"{where}: {recipe.env} is not a MuJoCo env, so it has no simulator states to render",
                           "drop [images], or use a Meta-World or Gymnasium MuJoCo task")

@@ -3,7 +3,8 @@
 * Entry point: :func:`pplkit.export.hdf5.export_hdf5` (``pplkit export hdf5``), and
   :func:`~pplkit.export.minari.export_minari`, :func:`~pplkit.export.cpl.export_cpl`,
   :func:`~pplkit.export.pt.export_pt` for the other layouts.
-* Config: their keyword arguments (``reference_episodes``, ``compression``, layout options).
+* Config: :class:`~pplkit.export.config.ExportConfig`, checked when built; every exporter takes
+  it whole, first (``export_hdf5(config, labels, out, …)``) and reads the fields of its format.
 * Output: a schema-v1 ``dataset`` file (read by :func:`pplkit.load`) or the target tool's
   layout; each call returns an :class:`~pplkit.export.source.ExportResult`.
 
@@ -19,10 +20,11 @@ convention (1 = segment ``a`` preferred, 0 = ``b``, 0.5 = tie) to the target's, 
 atomically. See ``docs/EXPORT.md``.
 """
 
+from pplkit.export.config import ExportConfig
 from pplkit.export.cpl import export_cpl
 from pplkit.export.hdf5 import export_hdf5
 from pplkit.export.minari import export_minari
 from pplkit.export.pt import export_pt
 from pplkit.export.source import ExportSource, load_source
 
-__all__ = ["ExportSource", "export_cpl", "export_hdf5", "export_minari", "export_pt", "load_source"]
+__all__ = ["ExportConfig", "ExportSource", "export_cpl", "export_hdf5", "export_minari", "export_pt", "load_source"]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from pplkit.options import check_options, option
+from pplkit.options import CheckedConfig, option
 from pplkit.storage.h5 import compression_or_none
 
 EXPORT_FORMATS = ("hdf5", "cpl", "pt", "minari")
@@ -19,7 +19,7 @@ CPL_LAYOUTS = ("pairs", "segments")
 
 
 @dataclasses.dataclass(frozen=True)
-class ExportConfig:
+class ExportConfig(CheckedConfig):
     """Every option of the exports but their inputs and outputs (docs/EXPORT.md).
 
     Attributes:
@@ -51,10 +51,6 @@ class ExportConfig:
     minari_jpeg: bool = option(True, flag="--jpeg", off_flag="--no-jpeg",
                                help="With images: Minari's default JPEG encoding (lossy, small), or raw frames "
                                     "(exact, 12 KiB a 64×64 frame; needs minari 0.5.4). Default: JPEG.")
-
-    def check(self) -> None:
-        """Refuse values out of range (the Python API builds configs directly)."""
-        check_options(self)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -49,7 +49,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from pplkit.errors import PplkitError
-from pplkit.export.config import CPL_LAYOUTS
+from pplkit.export.config import CPL_LAYOUTS, ExportConfig
 from pplkit.export.frames import export_frames, frames_origin, require_cover
 from pplkit.export.source import ExportResult, ExportSource, load_source
 from pplkit.storage.atomic import atomic_output, claim_output
@@ -177,13 +177,17 @@ def cpl_config(npz: Path | str, layout: str, n_segments: int, label_key: str,
     )
 
 
-def export_cpl(labels: Path | str, out: Path | str, *, rollouts: Path | str | None = None, layout: str = "pairs",
-               compress: bool = False, images: Path | str | None = None) -> ExportResult:
-    """Write CPL's segment npz to ``out`` atomically (``compress``: ``np.savez_compressed``) and the
-    matching config fragment to :func:`config_path` (``details["config"]``).
+def export_cpl(config: ExportConfig, labels: Path | str, out: Path | str, *, rollouts: Path | str | None = None,
+               images: Path | str | None = None) -> ExportResult:
+    """Write CPL's segment npz to ``out`` atomically and the matching config fragment to
+    :func:`config_path` (``details["config"]``).
+
+    ``config``: the export's options; this format reads ``cpl_layout`` (``pairs`` or
+    ``segments``) and ``cpl_compress`` (``np.savez_compressed``).
 
     ``images``: an images file of the labels' rollouts (default: the rollouts' own frames, if
     any): ``obs`` becomes CPL's image obs ``(N, L, 3, H, W) uint8`` (see the module docstring)."""
+    layout, compress = config.cpl_layout, config.cpl_compress
     yaml_path = config_path(out)
     if yaml_path == Path(out):
         raise PplkitError(f"output {out} ends in .yaml, the name of its CPL config", "name the npz OUT.npz")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from pplkit.export.config import ExportConfig
 from pplkit.export.frames import export_frames, frames_origin, require_cover
 from pplkit.export.reference import source_reference_scores
 from pplkit.export.source import ExportResult, ExportSource, load_source
@@ -35,25 +36,26 @@ RECORDING_ATTRS = ("record_config", "log_prob_units")
 
 
 def export_hdf5(
+    config: ExportConfig,
     labels: Path | str,
     out: Path | str,
     *,
     rollouts: Path | str | None = None,
-    reference_episodes: int | None = None,
-    reference_seed: int = 0,
-    compression: str | None = None,
-    command: str | None = None,
     oracle: Path | str | None = None,
     oracle_policy: str = "oracle",
     images: Path | str | None = None,
+    command: str | None = None,
 ) -> ExportResult:
     """Write ``out`` (kind ``dataset``) from ``labels`` and their verified rollouts.
+
+    ``config``: the export's options; this format reads ``reference_episodes``,
+    ``reference_seed`` and ``compression``.
 
     ``images``: an ``images`` file (``pplkit render``) of those rollouts whose frames the
     dataset carries (``frames/*``); without it, the rollouts' own frames if they have any.
     Refused when its rollouts checksum differs or a labelled segment's steps lack frames.
 
-    ``reference_episodes=None`` takes the reference scores from the rollouts' random/oracle
+    ``config.reference_episodes=None`` takes the reference scores from the rollouts' random/oracle
     episodes where present (else records 10 episodes each); ``N`` records N episodes of each.
     Oracle episodes need ``oracle`` (a zoo folder or checkpoint zip, entry ``oracle_policy``):
     a checkpoint named in the labels' provenance is never opened.
@@ -61,8 +63,8 @@ def export_hdf5(
     refuse_overlap({"--out": out}, {"the labels file it reads": labels, "the rollouts file it reads": rollouts,
                                     "the images file it reads": images, "the oracle it reads": zoo_inputs(oracle)})
     with claim_output(out):  # a second export of the same file fails now, not after the work
-        return _export_hdf5(labels, out, rollouts, reference_episodes, reference_seed, compression, command,
-                            oracle, oracle_policy, images)
+        return _export_hdf5(labels, out, rollouts, config.reference_episodes, config.reference_seed,
+                            config.compression, command, oracle, oracle_policy, images)
 
 
 def _export_hdf5(labels: Path | str, out: Path | str, rollouts: Path | str | None, reference_episodes: int | None,

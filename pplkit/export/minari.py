@@ -54,6 +54,7 @@ import numpy as np
 
 from pplkit.envs import METAWORLD_ENTRY_POINT, EnvDescription
 from pplkit.errors import PplkitError
+from pplkit.export.config import ExportConfig
 from pplkit.export.frames import export_frames, frames_origin
 from pplkit.export.reference import source_reference_scores
 from pplkit.export.source import ExportResult, load_source
@@ -231,26 +232,28 @@ def _move_into_place(tmp_root: Path, root: Path, dataset_id: str, force: bool) -
 
 
 def export_minari(
+    config: ExportConfig,
     labels: Path | str,
     dataset_id: str,
     *,
     root: Path | str | None = None,
     rollouts: Path | str | None = None,
     force: bool = False,
-    reference_episodes: int | None = None,
-    reference_seed: int = 0,
     oracle: Path | str | None = None,
     oracle_policy: str = "oracle",
     images: Path | str | None = None,
-    jpeg: bool = True,
 ) -> ExportResult:
     """Write Minari dataset ``dataset_id`` under ``root`` and its preference sidecar.
+
+    ``config``: the export's options; this format reads ``reference_episodes``,
+    ``reference_seed`` and ``minari_jpeg``.
 
     ``oracle`` (a zoo folder or checkpoint zip) is what oracle reference episodes use, as
     for :func:`pplkit.export.hdf5.export_hdf5`. ``images``: an images file of the labels'
     rollouts with a frame of every step (default: the rollouts' own frames, if any): the
-    observations become ``Dict(state, image)`` (see the module docstring). ``jpeg=False``
+    observations become ``Dict(state, image)`` (see the module docstring). ``minari_jpeg=False``
     stores the frames raw (Minari 0.5.4's ``jpeg_encoding=False``): exact, and larger."""
+    jpeg, reference_episodes, reference_seed = config.minari_jpeg, config.reference_episodes, config.reference_seed
     check_dataset_id(dataset_id)
     root_path = datasets_root(root)
     outputs = {"the Minari dataset": root_path / dataset_id, "its temporary folder": root_path / f".pplkit-minari-tmp-{os.getpid()}"}

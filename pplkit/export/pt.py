@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from pplkit.errors import PplkitError
+from pplkit.export.config import ExportConfig
 from pplkit.export.source import ExportResult, ExportSource, load_source
 from pplkit.storage.atomic import atomic_output, claim_output
 from pplkit.storage.paths import refuse_overlap
@@ -167,10 +168,13 @@ def write_pt_label_dir(folder: Path, files: dict[str, list[int]]) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def export_pt(labels: Path | str, out: Path | str, *, rollouts: Path | str | None = None,
+def export_pt(config: ExportConfig, labels: Path | str, out: Path | str, *, rollouts: Path | str | None = None,
               label_dir: Path | str | None = None) -> ExportResult:
     """Write the PT / Uni-RLHF arrays to ``out`` (``.npz``, or ``.h5``/``.hdf5``) atomically, and PT's
-    label layout to ``label_dir`` (default :func:`default_label_dir`)."""
+    label layout to ``label_dir`` (default :func:`default_label_dir`).
+
+    ``config``: the export's options; this format has none of its own (the arrays are fixed by
+    PT's reader), it takes the config so every exporter is called the same way."""
     out = Path(out)
     fmt = SUFFIXES.get(out.suffix.lower())
     if fmt is None:

@@ -12,7 +12,7 @@ import dataclasses
 from typing import Any
 
 from pplkit.errors import PplkitError
-from pplkit.options import check_options, option
+from pplkit.options import CheckedConfig, option
 from pplkit.render.backend import BACKENDS
 from pplkit.render.frames import CAMERA_PRESETS, RenderSettings
 
@@ -22,7 +22,7 @@ IMAGE_STEPS = ("all", "segments")
 
 
 @dataclasses.dataclass(frozen=True)
-class RenderConfig:
+class RenderConfig(CheckedConfig):
     """Every option of ``pplkit render`` but its inputs and output (docs/RENDERING.md).
 
     Attributes:
@@ -53,23 +53,14 @@ class RenderConfig:
     steps: str = option("all", choices=IMAGE_STEPS, cli=False,
                         help="all: every step and final observation; segments: the steps labelled segments cover.")
 
-    def check(self) -> None:
-        """Refuse values out of range (the Python API builds configs directly)."""
-        check_options(self)
-        self.settings()
+    def check_rules(self) -> None:
+        if not self.camera:
+            raise PplkitError("the camera name is empty", "pass e.g. --camera corner")
 
     def settings(self) -> RenderSettings:
         """The renderer's settings (``backend`` "" = chosen when rendering starts)."""
-        if not self.camera:
-            raise PplkitError("the camera name is empty", "pass e.g. --camera corner")
         return RenderSettings(size=self.size, camera=self.camera, fast=self.quality == "fast",
                               backend=self.backend or "", hide_goal=self.hide_goal)
-
-    @classmethod
-    def of(cls, settings: RenderSettings, processes: int = 1) -> RenderConfig:
-        """The config that gives ``settings`` (to check settings built directly)."""
-        return cls(size=settings.size, camera=settings.camera, hide_goal=settings.hide_goal,
-                   quality="fast" if settings.fast else "full", backend=settings.backend or None, processes=processes)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

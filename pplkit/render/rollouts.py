@@ -167,13 +167,12 @@ def _manifest(rollouts_sha: str, render: dict[str, Any], coverage: Coverage, uni
 
 
 def render_rollouts(
+    config: RenderConfig,
     rollouts_path: Path | str,
     out_path: Path | str,
-    settings: RenderSettings,
     *,
     steps: Any = None,
     labels_path: Path | str | None = None,
-    processes: int = 1,
     resume: bool = False,
     executor: Executor | None = None,
     progress: Callable[[RenderProgress], None] | None = None,
@@ -182,20 +181,21 @@ def render_rollouts(
     """Render recorded steps of ``rollouts_path`` from their simulator states into the images file ``out_path``.
 
     Args:
+        config: the rendering's options (checked when built): size (pixels), camera, quality,
+            ``backend`` (``None`` = chosen here, :func:`pplkit.render.backend.choose_backend`:
+            EGL, else OSMesa), and ``processes``, worker processes rendering side by side
+            (ignored with ``executor``).
         rollouts_path: a rollouts file with ``steps/sim_state`` (``pplkit record`` of a MuJoCo env).
         out_path: the images file to write (atomically; replaced if it exists).
-        settings: size (pixels), camera, quality; ``backend`` ``""`` = chosen here
-            (:func:`pplkit.render.backend.choose_backend`: EGL, else OSMesa).
         steps: render only these step rows (any shape); ``None`` with ``labels_path=None``
             renders every step and each episode's final observation (``frames/final_image``).
         labels_path: render only the rows the segments of this labels (or dataset) file
             cover; its provenance must name the rollouts' content checksum.
-        processes: worker processes rendering side by side (ignored with ``executor``).
         resume: continue the journal of an interrupted run with the same arguments.
         executor: run the units on it (:mod:`pplkit.executor`), e.g. Ray tasks.
         progress: called with a :class:`RenderProgress` after each unit.
 
-    Frames are ``uint8 (H, W, 3)`` RGB, ``H = W = settings.size``; frame f shows the state
+    Frames are ``uint8 (H, W, 3)`` RGB, ``H = W = config.size``; frame f shows the state
     ``steps/sim_state[step_index[f]]``. Raises :class:`PplkitError` for bad input, before any work.
     """
     from pplkit.storage.rollouts import read_rollouts
@@ -204,9 +204,7 @@ def render_rollouts(
     rollouts_path, out = Path(rollouts_path), Path(out_path)
     if steps is not None and labels_path is not None:
         raise PplkitError("give the steps to render or a labels file, not both")
-    if isinstance(processes, bool) or not isinstance(processes, int):
-        raise PplkitError(f"processes must be a positive integer, got {processes!r}", "pass e.g. --processes 2")
-    RenderConfig.of(settings, processes).check()
+    settings, processes = config.settings(), config.processes
     if not rollouts_path.is_file():
         raise PplkitError(f"rollouts file {rollouts_path} does not exist", "check the path")
     check_output_path(out)
