@@ -77,7 +77,6 @@ def annotate(
     from pplkit.storage.paths import refuse_overlap
 
     config = SessionConfig(**options_from_mapping(SessionConfig, options or {}, "the command line", flags=True))
-    config.check()
     require_web()
     text = read_instructions(instructions) or DEFAULT_INSTRUCTIONS
     refuse_overlap({"--out": out, "its journal": journal_path(out)},

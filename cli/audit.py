@@ -16,7 +16,7 @@ from rich.table import Table
 from pplkit.audit.config import AuditConfig
 from pplkit.cli.errors import on_interrupt, resume_argv
 from pplkit.cli.options import with_config_options
-from pplkit.options import options_from_mapping
+from pplkit.options import config_from_mapping
 
 console = Console()
 err_console = Console(stderr=True)
@@ -107,8 +107,7 @@ def audit(
     from pplkit.executor import Executor
     from pplkit.oracle.load import load_oracle
 
-    config = AuditConfig(**options_from_mapping(AuditConfig, options or {}, "the command line", flags=True))
-    config.check()
+    config = config_from_mapping(AuditConfig, options or {}, "the command line", flags=True)
     executor: Executor | None = None
     if ray is not None:
         from pplkit.build.ray_executor import RayExecutor, check_address

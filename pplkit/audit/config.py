@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 from pplkit.errors import PplkitError
-from pplkit.options import check_options, option
+from pplkit.options import CheckedConfig, option
 
 # What one audit may ask for: beyond these the cost is hours to days on a workstation, which
 # is a typo far more often than a plan (an audit of 10,000 pairs × 64 rollouts × 1,000 steps
@@ -21,7 +21,7 @@ MAX_ENV_STEPS = 10**10
 
 
 @dataclasses.dataclass(frozen=True)
-class AuditConfig:
+class AuditConfig(CheckedConfig):
     """Every option of ``pplkit audit`` but its inputs and output (docs/LABELS.md, "How right are the labels").
 
     Attributes:
@@ -50,9 +50,8 @@ class AuditConfig:
     processes: int = option(1, low=1, high=512, help="Local worker processes running the rollouts (1: this process).")
     resume: bool = option(False, help="Continue an interrupted audit of the same arguments in the same --out folder.")
 
-    def check(self) -> None:
-        """Refuse values out of range, and an audit whose env steps no machine finishes."""
-        check_options(self)
+    def check_rules(self) -> None:
+        """Refuse an audit whose env steps no machine finishes."""
         steps = 4 * self.pairs * self.rollouts * self.horizon  # at most four states per pair
         if steps > MAX_ENV_STEPS:
             raise PplkitError(

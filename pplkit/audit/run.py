@@ -183,7 +183,6 @@ def audit_labels(labels_path: Path | str, oracle: Any, out: Path | str, config: 
     from pplkit.export.source import load_source
 
     t0 = time.perf_counter()
-    config.check()
     out = check_output_folder(Path(out))
     labels_path = Path(labels_path)
     named = {"the labels file": labels_path, "the rollouts file": rollouts_path, "the oracle it reads": oracle_inputs(oracle),

@@ -37,7 +37,7 @@ import numpy as np
 
 from pplkit.errors import PplkitError
 from pplkit.human.answers import CHOICES, LABEL_OF_CHOICE, Answer, Segment, pair_key, write_human_labels
-from pplkit.options import check_options, option
+from pplkit.options import CheckedConfig, option
 from pplkit.storage.images import Frames
 from pplkit.storage.labels import Labels
 
@@ -48,7 +48,7 @@ STREAM_SELECT = 29
 
 
 @dataclasses.dataclass(frozen=True)
-class SessionConfig:
+class SessionConfig(CheckedConfig):
     """What a session asks (the same for every annotator given the same values).
 
     Attributes:
@@ -70,10 +70,6 @@ class SessionConfig:
     ranked_lists: bool = option(False, help="Ranked-list mode (LiRE): place each new clip into a growing ranked list "
                                             "by binary insertion; stores the lists and the pairs they imply.")
     list_size: int = option(8, low=2, high=4096, help="Ranked lists: clips per list.", hint="pass e.g. --list-size 8")
-
-    def check(self) -> None:
-        """Refuse values out of range (the Python API builds configs directly)."""
-        check_options(self)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -286,7 +282,6 @@ class Session:
     def __init__(self, labels: Labels, labels_path: Path, frames: Frames, rollouts: Path, annotator: str, out: Path,
                  config: SessionConfig, *, source: dict[str, Any] | None = None,
                  clock: Callable[[], float] = time.time) -> None:
-        config.check()
         if not annotator.strip():
             raise PplkitError("--annotator is empty", "pass a name or id, e.g. --annotator alice")
         self.labels, self.labels_path, self.frames, self.rollouts = labels, Path(labels_path), frames, Path(rollouts)
@@ -596,7 +591,6 @@ def open_session(labels_path: Path, images_path: Path, annotator: str, out: Path
     from pplkit.storage.labels import read_labels
 
     labels_path, images_path, out = Path(labels_path), Path(images_path), Path(out)
-    config.check()
     labels = read_labels(labels_path)
     frames = read_images(images_path)
     found = resolve_rollouts(labels, labels_path, frames, rollouts)
