@@ -97,7 +97,7 @@ def main() -> None:
     from pplkit.data import oracles_dir
     from pplkit.envs import describe_env
     from pplkit.label.monte_carlo import ActorWeights, run_value_job, segment_states, value_jobs
-    from pplkit.oracle.load import load_oracle
+    from pplkit.oracle.zoo_models import load_oracle
     from pplkit.record.recorder import record_rollouts, scripted_behaviour
     from pplkit.storage.rollouts import read_rollouts
 

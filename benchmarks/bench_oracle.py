@@ -4,7 +4,7 @@ Same env, seed, network, torch threads and SB3 hyper-parameters everywhere; timi
 ``model.learn`` only (env and model construction excluded), in wall and process CPU time.
 
 * **callback overhead (the bar, < 5 %)** — two identical SAC models in one process, one
-  learning with pplkit's callback (:func:`pplkit.oracle.train._make_callback`, evaluations
+  learning with pplkit's callback (:func:`pplkit.oracle.callback.make_callback`, evaluations
   and checkpoints scheduled beyond the budget), one with none, alternating in chunks of
   ``--chunk`` steps (order ABBA), so the load of other processes on this shared 2-core
   machine hits both alike;
@@ -40,16 +40,17 @@ def _sac(task: str, steps: int, seed: int, net: tuple[int, ...], learning_starts
 def interleaved(task: str, steps: int, chunk: int, seed: int, net: tuple[int, ...], learning_starts: int,
                 threads: int) -> dict[str, tuple[float, float]]:
     """(wall, CPU) seconds of ``learn`` per variant, ``bare`` and ``pplkit callback``, chunk by chunk."""
-    from pplkit.oracle.train import TrainConfig, TrainReporter, _make_callback, _Run, validate_config
+    from pplkit.oracle.callback import make_callback
+    from pplkit.oracle.config import TrainConfig
+    from pplkit.oracle.run import TrainingRun, TrainReporter
 
     config = TrainConfig(env=task, steps=steps, seed=seed, net=net, learning_starts=learning_starts,
                          eval_every=steps + 1, checkpoint_every=steps + 1, threads=threads)
-    desc, milestones = validate_config(config)
     models = {"bare": _sac(task, steps, seed, net, learning_starts), "pplkit callback": _sac(task, steps, seed, net, learning_starts)}
     totals = {name: [0.0, 0.0] for name in models}
     with tempfile.TemporaryDirectory() as tmp:
-        run = _Run(config, Path(tmp), desc, milestones, TrainReporter(), None, {})
-        callback = _make_callback(run)
+        run = TrainingRun(config, Path(tmp), TrainReporter(), None, {})
+        callback = make_callback(run)
         for k in range(steps // chunk):
             order = list(models) if k % 2 == 0 else list(models)[::-1]
             for name in order:
@@ -84,14 +85,15 @@ def callback_seconds_per_step(task: str, calls: int = 200_000) -> float:
     from stable_baselines3 import SAC
 
     from pplkit.envs import make_env
-    from pplkit.oracle.train import TrainConfig, TrainReporter, _make_callback, _Run, validate_config
+    from pplkit.oracle.callback import make_callback
+    from pplkit.oracle.config import TrainConfig
+    from pplkit.oracle.run import TrainingRun, TrainReporter
 
     config = TrainConfig(env=task, steps=10 * calls, eval_every=10 * calls, checkpoint_every=10 * calls, net=(16, 16))
-    desc, milestones = validate_config(config)
     with tempfile.TemporaryDirectory() as tmp:
-        run = _Run(config, Path(tmp), desc, milestones, TrainReporter(), None, {})
-        model = SAC("MlpPolicy", make_env(desc), policy_kwargs={"net_arch": [16, 16]}, device="cpu")
-        callback = _make_callback(run)
+        run = TrainingRun(config, Path(tmp), TrainReporter(), None, {})
+        model = SAC("MlpPolicy", make_env(run.desc), policy_kwargs={"net_arch": [16, 16]}, device="cpu")
+        callback = make_callback(run)
         callback.init_callback(model)
         callback.on_training_start({}, {})
         t = time.perf_counter()

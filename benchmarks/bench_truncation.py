@@ -92,7 +92,7 @@ def main() -> int:
     torch.set_num_threads(1)
     from pplkit.envs import describe_env
     from pplkit.label.critic import CriticConfig, evaluate_kl
-    from pplkit.oracle.load import entropy_coefficient
+    from pplkit.oracle.zoo_models import entropy_coefficient
     from pplkit.record.recorder import behaviour_from_model, random_behaviour, record_rollouts
 
     steps = args.train_steps or (4000 if args.quick else 8000)

@@ -103,7 +103,7 @@ def agree(
         names = ("reward", "advantage", "advantage-td", "policy-regret")
     loaded = None
     if oracle is not None:
-        from pplkit.oracle.load import load_oracle
+        from pplkit.oracle.zoo_models import load_oracle
 
         loaded = load_oracle(oracle, key=oracle_policy)
     if with_labels is not None and (oracle is not None or rollouts is not None):

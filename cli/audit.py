@@ -105,7 +105,7 @@ def audit(
     """
     from pplkit.audit.run import audit_labels
     from pplkit.executor import Executor
-    from pplkit.oracle.load import load_oracle
+    from pplkit.oracle.zoo_models import load_oracle
 
     config = AuditConfig(**options_from_mapping(AuditConfig, options or {}, "the command line", flags=True))
     config.check()

@@ -167,10 +167,9 @@ def evaluate(
     Example: pplkit oracle eval runs/bp --policy oracle --episodes 50
     """
     from pplkit.oracle.evaluate import evaluate_model
-    from pplkit.oracle.load import resolve_policies
+    from pplkit.oracle.zoo_models import resolve_policies
 
     config = EvalConfig(**options_from_mapping(EvalConfig, options or {}, "the command line", flags=True))
-    config.check()
     episodes, seed, max_episode_steps = config.episodes, config.seed, config.max_episode_steps
     targets = resolve_policies(source, policy_keys(policy), env=env, max_episode_steps=max_episode_steps)
     kind = "deterministic" if deterministic else "stochastic"
@@ -264,7 +263,6 @@ def refit(
     if "steps" not in given:
         raise PplkitError("no --steps given", "pass the gradient steps of the refit, e.g. --steps 20000")
     config = RefitConfig(**given)
-    config.check()
     command = command_line(["pplkit", "oracle", "refit"], RefitConfig, given, before=[str(zoo), *map(str, rollouts)],
                            after=["--out", str(out)] + (["--force"] if force else []))
     bar = Progress(TextColumn("[bold]critic refit"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),

@@ -191,7 +191,7 @@ def test_scores_computed_for_the_answers_equal_the_label_stages(tmp_path):
 
     from pplkit.human.agreement import agreement_report, score_segments
     from pplkit.human.imports import import_labels
-    from pplkit.oracle.load import load_oracle
+    from pplkit.oracle.zoo_models import load_oracle
 
     write_rollouts(tmp_path / "r.h5", synthetic_rollouts())
     ckpt = tmp_path / "oracle.zip"

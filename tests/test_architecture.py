@@ -3,7 +3,10 @@
 Every ``import`` / ``from … import`` of pplkit and the CLI counts, at module level or inside
 a function (a lazy import is still a dependency). Each module belongs to one *part* (a stage
 package, the core modules, the CLI); :data:`ALLOWED` says which parts a part may import,
-and a pplkit import that the table does not allow fails here with its file and line.
+and a pplkit import that the table does not allow fails here with its file and line. No
+two modules may import each other, directly or around a circle, function-level imports
+included (a function-level import hides a circle; it does not break it); only imports under
+``if TYPE_CHECKING:`` (never run) are left out of that check.
 """
 
 from __future__ import annotations
@@ -58,6 +61,8 @@ class Edge:
     target: str
     where: str
     maybe_attribute: bool = False
+    names: tuple[str, ...] = ()  # what a ``from target import …`` names (empty for ``import target``)
+    type_only: bool = False  # under ``if TYPE_CHECKING:``: never imported when the code runs
 
 
 def part(module: str) -> str:
@@ -96,9 +101,13 @@ def source_files() -> list[Path]:
 def imports_of(module: str, text: str, where: str = "<text>", is_package: bool = False) -> list[Edge]:
     """Every module ``text`` imports (absolute and relative; ``from pkg import sub`` names ``pkg.sub``)."""
     edges = []
-    for node in ast.walk(ast.parse(text)):
+    tree = ast.parse(text)
+    type_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If) and _is_type_checking(node.test)
+                 for stmt in node.body for n in ast.walk(stmt)}
+    for node in ast.walk(tree):
+        hidden = id(node) in type_only
         if isinstance(node, ast.Import):
-            edges += [Edge(module, alias.name, f"{where}:{node.lineno}") for alias in node.names]
+            edges += [Edge(module, alias.name, f"{where}:{node.lineno}", type_only=hidden) for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = module.split(".")
@@ -106,10 +115,17 @@ def imports_of(module: str, text: str, where: str = "<text>", is_package: bool =
                 target = ".".join(base + ([node.module] if node.module else []))
             else:
                 target = node.module or ""
-            edges.append(Edge(module, target, f"{where}:{node.lineno}"))
+            names = tuple(alias.name for alias in node.names)
+            edges.append(Edge(module, target, f"{where}:{node.lineno}", names=names, type_only=hidden))
             for alias in node.names:  # `from pplkit.label import scores` imports a submodule
-                edges.append(Edge(module, f"{target}.{alias.name}", f"{where}:{node.lineno}", maybe_attribute=True))
+                edges.append(Edge(module, f"{target}.{alias.name}", f"{where}:{node.lineno}", maybe_attribute=True,
+                                  type_only=hidden))
     return edges
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
 
 
 @functools.cache
@@ -185,6 +201,64 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
+def module_graph(edges: Iterable[Edge], modules: set[str]) -> dict[str, dict[str, str]]:
+    """``source → {target: where}`` over pplkit's modules, function-level imports included.
+
+    ``from pkg import sub`` (every name a submodule) depends on ``pkg.sub``, not on ``pkg``'s
+    ``__init__`` (which Python has already begun when it reaches the submodule); imports
+    under ``if TYPE_CHECKING:`` never run and are left out.
+    """
+    graph: dict[str, dict[str, str]] = {}
+    for e in edges:
+        if e.type_only or e.target not in modules or e.target == e.source:
+            continue
+        if e.names and all(f"{e.target}.{n}" in modules for n in e.names):
+            continue  # only submodules are imported: their own edges count
+        graph.setdefault(e.source, {}).setdefault(e.target, e.where)
+    return graph
+
+
+def import_circles(graph: dict[str, dict[str, str]]) -> list[list[str]]:
+    """Every set of modules that import each other around a circle (strongly connected, 2 or more), sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles: list[list[str]] = []
+
+    def visit(node: str) -> None:  # Tarjan's algorithm
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for nxt in sorted(graph.get(node, {})):
+            if nxt not in index:
+                visit(nxt)
+                low[node] = min(low[node], low[nxt])
+            elif nxt in on_stack:
+                low[node] = min(low[node], index[nxt])
+        if low[node] == index[node]:
+            group = []
+            while True:
+                member = stack.pop()
+                on_stack.discard(member)
+                group.append(member)
+                if member == node:
+                    break
+            if len(group) > 1:
+                circles.append(sorted(group))
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    return sorted(circles)
+
+
+def describe_circle(graph: dict[str, dict[str, str]], circle: list[str]) -> str:
+    members = set(circle)
+    links = [f"{a} → {b} ({where})" for a in circle for b, where in sorted(graph.get(a, {}).items()) if b in members]
+    return "; ".join(links)
+
+
 def test_every_import_follows_the_rules():
     edges, modules = all_edges()
     assert len(edges) > 200  # the scan sees the code (a broken scan would pass vacuously)
@@ -197,6 +271,15 @@ def test_no_cycle_between_parts():
     assert {"storage", "record", "label", "build", "cli"} <= set(graph)
     assert find_cycle(graph) is None
     assert find_cycle({p: allowed - {p} for p, allowed in ALLOWED.items()}) is None  # the table itself is layered
+
+
+def test_no_import_circle_between_modules():
+    edges, modules = all_edges()
+    graph = module_graph(edges, modules)
+    assert len(graph) > 100 and "pplkit.storage.views" in graph  # the scan sees the code
+    assert "pplkit.oracle.config" in graph["pplkit.oracle.zoo"]  # a function-level import (zoo.py's read of a config)
+    circles = import_circles(graph)
+    assert circles == [], "import circles: " + " | ".join(describe_circle(graph, c) for c in circles)
 
 
 def test_every_module_belongs_to_a_part():
@@ -237,6 +320,28 @@ def test_relative_imports_are_resolved():
     assert {e.target for e in edges} >= {"pplkit.storage", "pplkit.storage.h5", "pplkit.label", "pplkit.label.x"}
 
 
+def test_import_circles_are_found_through_function_level_imports():
+    modules = {"pplkit.storage", "pplkit.storage.a", "pplkit.storage.b", "pplkit.storage.c", "pplkit.audit",
+               "pplkit.audit.run", "pplkit.audit.stats"}
+    edges = [*imports_of("pplkit.storage.a", "from pplkit.storage.b import x\n", "a.py"),
+             *imports_of("pplkit.storage.b", "def f():\n    from pplkit.storage.a import y\n", "b.py"),
+             *imports_of("pplkit.storage.c", "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                                             "    from pplkit.storage.a import z\n", "c.py"),
+             *imports_of("pplkit.storage.a", "def g():\n    import pplkit.storage.c\n", "a.py")]
+    graph = module_graph(edges, modules)
+    assert graph["pplkit.storage.b"] == {"pplkit.storage.a": "b.py:2"}  # the function-level import counts
+    assert "pplkit.storage.c" not in graph  # a TYPE_CHECKING import never runs
+    assert import_circles(graph) == [["pplkit.storage.a", "pplkit.storage.b"]]
+    assert "pplkit.storage.b → pplkit.storage.a (b.py:2)" in describe_circle(graph, ["pplkit.storage.a", "pplkit.storage.b"])
+    # a package whose __init__ imports its run module, which imports a sibling submodule through the package: no circle
+    package = [*imports_of("pplkit.audit", "from pplkit.audit.run import audit\n", "i.py", is_package=True),
+               *imports_of("pplkit.audit.run", "from pplkit.audit import stats\n", "r.py")]
+    assert import_circles(module_graph(package, modules)) == []
+    assert import_circles(module_graph(
+        [*package, *imports_of("pplkit.audit.run", "from pplkit.audit import AUDIT\n", "r.py")], modules)) == [
+        ["pplkit.audit", "pplkit.audit.run"]]  # a name of the package itself: a circle
+
+
 def test_cycles_are_found():
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": {"c"}}) is None
@@ -247,7 +352,7 @@ def test_stage_packages_name_entry_point_config_and_output():
         doc = ast.get_docstring(ast.parse((ROOT / "pplkit" / package / "__init__.py").read_text())) or ""
         for word in ("Entry point:", "Config:", "Output:"):
             assert word in doc, f"pplkit/{package}/__init__.py's docstring lacks {word!r}"
-    doc = ast.get_docstring(ast.parse((ROOT / "pplkit" / "loader.py").read_text())) or ""
+    doc = ast.get_docstring(ast.parse((ROOT / "pplkit" / "loader" / "__init__.py").read_text())) or ""
     assert all(word in doc for word in ("Entry point:", "Config:", "Output:"))
 
 

@@ -139,7 +139,7 @@ def _independent_value(cheetah, row: int, rollouts: int, horizon: int, seed: int
     import h5py
     import torch
 
-    from pplkit.oracle.load import load_oracle
+    from pplkit.oracle.zoo_models import load_oracle
 
     oracle = load_oracle(cheetah / "zoo")
     with h5py.File(cheetah / "rollouts.h5") as f:
@@ -199,7 +199,7 @@ def _job(oracle, r, rows, advance, keys, rollouts=6, horizon=60, seed=0):
 def test_telescoped_truth_equals_per_step_monte_carlo_and_restores_are_exact(cheetah):
     """Σ_k γ^k [Q̂(s_k, a_k) − V̂(s_k)] with Q̂ from restoring s_k and stepping a_k (fresh noise per step)
     equals the two-value form within its Monte-Carlo error: the dynamics are deterministic given the state."""
-    from pplkit.oracle.load import load_oracle
+    from pplkit.oracle.zoo_models import load_oracle
     from pplkit.storage.rollouts import read_rollouts
 
     oracle = load_oracle(cheetah / "zoo")
@@ -250,7 +250,7 @@ def test_reuse_takes_an_earlier_audits_values_and_rolls_out_nothing(cheetah, aud
 
 def test_an_interrupted_audit_resumes_from_its_journal(cheetah, audited, tmp_path):
     from pplkit.audit import audit_labels
-    from pplkit.oracle.load import load_oracle
+    from pplkit.oracle.zoo_models import load_oracle
 
     oracle = load_oracle(cheetah / "zoo")
     config = AuditConfig(pairs=12, rollouts=4, horizon=60, envs=4)

@@ -3,7 +3,7 @@ no temp file or lock left, inputs unchanged.
 
 * A real full disk (a 2 MB tmpfs, where this process may mount one) under ``record`` and
   ``export hdf5``, at several amounts of free space, and injected write errors at every write
-  h5py makes (both of :func:`pplkit.storage.h5.h5_writer`'s paths).
+  h5py makes (both of :func:`pplkit.storage.writer.h5_writer`'s paths).
 * Recipe values of the wrong type and cross-stage constraints, refused before any work.
 * Sizes with no sane bound, outputs that are inputs, non-finite values, Ctrl-C.
 """
@@ -115,7 +115,7 @@ def test_record_on_a_full_tmpfs_then_resume(inputs, tmpfs, free_kb):
 
 
 class _Failing:
-    """Stands for the raw file under :class:`pplkit.storage.h5._FullDiskSink`: the n-th write fails with ENOSPC."""
+    """Stands for the raw file under :class:`pplkit.storage.writer._FullDiskSink`: the n-th write fails with ENOSPC."""
 
     def __init__(self, raw, n: int) -> None:
         self.raw, self.n, self.writes = raw, n, 0
@@ -135,16 +135,16 @@ def test_injected_h5py_write_errors_on_the_direct_path(inputs, tmp_path, monkeyp
     """Files too large to build in memory are written through a sink that keeps h5py's first error."""
     import builtins
 
-    import pplkit.storage.h5 as h5
+    import pplkit.storage.writer as writer
 
-    monkeypatch.setattr(h5, "IN_MEMORY_MAX_BYTES", 0)
+    monkeypatch.setattr(writer, "IN_MEMORY_MAX_BYTES", 0)
     real_open = builtins.open
 
     def failing_open(file, mode="r", *args, **kwargs):
         handle = real_open(file, mode, *args, **kwargs)
         return _Failing(handle, nth) if mode == "w+b" and ".d.h5.tmp-" in str(file) else handle
 
-    monkeypatch.setattr(h5, "open", failing_open, raising=False)
+    monkeypatch.setattr(writer, "open", failing_open, raising=False)
     result = runner.invoke(app, ["export", "hdf5", str(inputs / "labels.h5"), str(tmp_path / "d.h5")])
     assert_one_error(result, "no space left on device writing", "d.h5")
     assert not (tmp_path / "d.h5").exists() and leftovers(tmp_path) == []

@@ -69,8 +69,8 @@ def same_training(a: Path, b: Path) -> None:
     """
     import torch
 
-    from pplkit.oracle.load import load_oracle
     from pplkit.oracle.zoo import load_zoo
+    from pplkit.oracle.zoo_models import load_oracle
     from pplkit.storage.labels import read_labels
     from pplkit.storage.rollouts import read_rollouts
 

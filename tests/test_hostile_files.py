@@ -323,7 +323,7 @@ def test_bare_checkpoint_zip_is_unverified_and_loads_without_running_its_pickle(
     assert result.exit_code == 0 and "unverified" in result.output and not marker.exists()
     from stable_baselines3 import SAC
 
-    from pplkit.oracle.load import load_sac
+    from pplkit.oracle.zoo_models import load_sac
 
     model = load_sac(path)
     assert not marker.exists() and model.actor is model.policy.actor

@@ -127,7 +127,7 @@ def test_lazy_decoded_frame_cache_stays_bounded(built):
     lazy = pplkit.load(folder / "dataset.h5", lazy=True, cache_bytes=9 * 20 * SIZE * SIZE * 3)  # 20 frames per array
     for seed in range(6):
         lazy.sample(8, seed, fields="image")
-    reader = lazy._on_disk("frames/image")
+    reader = lazy._on_disk("frames/image").window_reader
     assert not reader.mapped and reader._cache_chunks == 20 and 0 < len(reader._cache) <= 20
     assert lazy.sample(8, 0, fields="image")["image_a"].shape[0] == 8
 
@@ -233,7 +233,7 @@ def test_contact_sheet_refuses_images_of_other_rollouts(built, tmp_path):
 
 def test_frames_are_read_as_raw_chunks_and_equal_hdf5s_reads(tmp_path):
     from pplkit.errors import DatasetFileError
-    from pplkit.storage.lazy_arrays import OnDiskArray
+    from pplkit.storage.lazy_arrays import WindowReader
 
     rng = np.random.default_rng(0)
     smooth = np.stack([frame_of_step(t) for t in range(40)])
@@ -248,18 +248,18 @@ def test_frames_are_read_as_raw_chunks_and_equal_hdf5s_reads(tmp_path):
     starts = np.array([0, 35, 3, 3, 20, 7])
     with h5py.File(path, "r") as f:
         for name, data in (("smooth", smooth), ("noise", noise)):
-            array = OnDiskArray(f[name], path, cache_bytes=6 * SIZE * SIZE * 3)
+            array = WindowReader(f[name], path, cache_bytes=6 * SIZE * SIZE * 3)
             assert array.raw_chunks and not array.mapped
             for width in (5, 1, 5):  # the second pass finds some rows in the cache
                 want = data[starts[:, None] + np.arange(width)] if width > 1 else data[starts]
                 np.testing.assert_array_equal(array.windows(starts, width), want)
             assert len(array._cache) <= 6
-        assert not OnDiskArray(f["two_rows"], path).raw_chunks and not OnDiskArray(f["lzf"], path).raw_chunks
+        assert not WindowReader(f["two_rows"], path).raw_chunks and not WindowReader(f["lzf"], path).raw_chunks
     with open(path, "r+b") as handle:  # damage chunk 7 of "smooth"
         handle.seek(offset)
         handle.write(b"\xff" * 32)
     with h5py.File(path, "r") as f:
-        array = OnDiskArray(f["smooth"], path)
+        array = WindowReader(f["smooth"], path)
         np.testing.assert_array_equal(array.windows(np.array([0]), 5), smooth[None, 0:5])
         with pytest.raises(DatasetFileError, match="chunk of row 7"):
             array.windows(np.array([5]), 4)

@@ -13,7 +13,7 @@ import pplkit.loader
 from pplkit.errors import DatasetFileError, PplkitError
 from pplkit.export import export_hdf5
 from pplkit.loader import BATCH_KEYS, FIELDS, PreferenceDataset
-from pplkit.storage.lazy_arrays import OnDiskArray
+from pplkit.storage.lazy_arrays import WindowReader
 from tests.fixtures_dataset import write_dataset_files
 
 # Episodes longer than the 256-row HDF5 chunks, so lazy reads span chunks and runs.
@@ -106,7 +106,7 @@ def test_lazy_window_reads_match_numpy_for_every_layout(tmp_path):
     with h5py.File(tmp_path / "x.h5", "r") as f:
         for name in ("contiguous", "in_order", "gzip", "out_of_order", "big_endian"):
             # A cache of 4 chunks (the least it keeps): later windows need chunks it has dropped.
-            array = OnDiskArray(f[name], tmp_path / "x.h5", cache_bytes=4 * 16 * 3 * 4)
+            array = WindowReader(f[name], tmp_path / "x.h5", cache_bytes=4 * 16 * 3 * 4)
             mapped[name] = array.mapped
             for width in (1, 5, 16, 40, 5, 1):
                 starts = np.concatenate([[0, 1000 - width, 500, 500], rng.integers(0, 1000 - width, size=30)])

@@ -48,7 +48,7 @@ def cheetah(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def loaded(cheetah):
-    from pplkit.oracle.load import load_oracle
+    from pplkit.oracle.zoo_models import load_oracle
     from pplkit.storage.rollouts import read_rollouts
 
     return load_oracle(cheetah / "zoo"), read_rollouts(cheetah / "rollouts.h5")
@@ -280,7 +280,7 @@ def test_rollouts_without_states_and_labels_without_an_oracle_are_refused(cheeta
 def test_units_in_worker_processes_give_the_same_file(cheetah, tmp_path):
     from pplkit.executor import ProcessExecutor
     from pplkit.label.labeller import LabelConfig, label_rollouts
-    from pplkit.oracle.load import load_oracle
+    from pplkit.oracle.zoo_models import load_oracle
     from pplkit.storage.labels import read_labels
 
     config = LabelConfig(scores=("mc-advantage", "advantage", "reward"), segments=12, segment_length=L, pairing="dense",

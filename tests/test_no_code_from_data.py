@@ -7,7 +7,7 @@ appear then). zoo.json carries the hostile zip's own sha256, so the checksum che
 and only the loader stands between the payload and the machine. Three vectors:
 
 1. **Checkpoints**: ``pplkit record``, ``label``, ``oracle eval/pack/refit/show``, export's
-   reference episodes and :func:`pplkit.oracle.load.load_oracle` read a hostile zoo with
+   reference episodes and :func:`pplkit.oracle.zoo_models.load_oracle` read a hostile zoo with
    the payload ignored (same weights, same recorded actions), never creating the marker; a
    zip that is not a zip, a zip bomb, weights that do not fit the recorded architecture, a
    pickle in place of the tensors and pickled policy options are refused with one
@@ -40,8 +40,8 @@ from typer.testing import CliRunner
 
 from pplkit.cli.app import app
 from pplkit.errors import PplkitError
-from pplkit.oracle.load import load_oracle, load_sac
 from pplkit.oracle.zoo import ZOO_FILE, load_zoo
+from pplkit.oracle.zoo_models import load_oracle, load_sac
 from pplkit.storage.checksums import file_sha256
 from tests.fixtures_dataset import write_dataset_files
 from tests.fixtures_zoo import make_zoo

@@ -8,8 +8,8 @@ import pytest
 from typer.testing import CliRunner
 
 from pplkit.cli.app import app
-from pplkit.oracle.load import load_oracle
 from pplkit.oracle.zoo import load_zoo
+from pplkit.oracle.zoo_models import load_oracle
 
 pytestmark = pytest.mark.slow  # oracle training through the CLI
 

@@ -14,7 +14,7 @@ from pplkit.envs import describe_env, make_env
 from pplkit.errors import PplkitError
 from pplkit.oracle.demos import Demos, collect_scripted_demos, demos_from_rollouts, parse_demos
 from pplkit.oracle.replay import DemoReplayBuffer, install_demos
-from pplkit.oracle.train import TrainConfig, read_run, train_oracle, validate_config
+from pplkit.oracle.train import TrainConfig, read_run, train_oracle
 from pplkit.storage.rollouts import write_rollouts
 from tests.fixtures_rollouts import synthetic_rollouts
 
@@ -103,7 +103,7 @@ def test_scripted_demos_on_metaworld_are_clipped_seeded_and_succeed():
 
 def test_no_scripted_policy_outside_metaworld():
     with pytest.raises(PplkitError, match="no scripted policy"):
-        validate_config(TrainConfig(env="Pendulum-v1", steps=100, demos="scripted:2"))
+        TrainConfig(env="Pendulum-v1", steps=100, demos="scripted:2")  # refused when built
 
 
 def test_rollouts_file_as_demos_trains_and_is_recorded(tmp_path):
@@ -234,10 +234,10 @@ def test_nll_cloning_shrinks_sigma_at_the_demos_where_mse_leaves_it():
 
 def test_unknown_cloning_loss_is_refused():
     from pplkit.errors import PplkitError
-    from pplkit.oracle.train import TrainConfig, validate_config
+    from pplkit.oracle.train import TrainConfig
 
     with pytest.raises(PplkitError, match="demo-bc-loss must be one of mse, nll, mse\\+nll"):
-        validate_config(TrainConfig(env="Pendulum-v1", steps=10, demos="x.h5", demo_bc=0.4, demo_bc_loss="l1"))
+        TrainConfig(env="Pendulum-v1", steps=10, demos="x.h5", demo_bc=0.4, demo_bc_loss="l1")
 
 
 def _halving_expert(obs: np.ndarray) -> np.ndarray:
@@ -299,7 +299,7 @@ def test_expert_labels_with_the_scripted_expert_train_and_are_recorded(tmp_path)
 @pytest.mark.parametrize("kwargs", [dict(demos="scripted:2"), dict(demo_bc=0.4, demos="x.h5"), dict()])
 def test_expert_labels_need_a_scripted_expert_and_a_cloning_weight(kwargs):
     with pytest.raises(PplkitError, match="expert-labels needs a scripted expert and a cloning weight"):
-        validate_config(TrainConfig(env="drawer-open-v3", steps=10, expert_labels=True, **kwargs))
+        TrainConfig(env="drawer-open-v3", steps=10, expert_labels=True, **kwargs)
 
 
 def test_a_resumed_run_labels_its_restored_buffer_again(tmp_path, monkeypatch):

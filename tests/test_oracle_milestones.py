@@ -240,3 +240,13 @@ def test_returns_are_checked_once_against_their_threshold():
     verified, v_oracle = verify_on_heldout(cps, chosen, oracle, heldout=held, rule="first-over")
     assert (verified[0].heldout, verified[0].on_target) == (-1100.0, False)
     assert v_oracle is not None and v_oracle.on_target and held.asked == [(500, 0), (1500, 0)]
+
+
+def test_on_target_is_one_rule_for_milestones_and_the_oracle():
+    from pplkit.oracle.milestones import on_target
+
+    rule = dict(tolerance=0.05, bar=0.95)
+    assert on_target(0.52, 0.5, **rule) and on_target(0.45, 0.5, **rule) and on_target(0.55, 0.5, **rule)
+    assert not on_target(0.56, 0.5, **rule) and not on_target(0.44, 0.5, **rule)
+    assert on_target(0.95, None, **rule) and not on_target(0.94, None, **rule)  # the oracle: at or over the bar
+    assert on_target(1.0, 1.0, **rule) and on_target(0.96, 1.0, **rule) and not on_target(0.9, 1.0, **rule)

@@ -17,10 +17,10 @@ from stable_baselines3 import SAC
 
 from pplkit.errors import PplkitError
 from pplkit.oracle.card import card_text
-from pplkit.oracle.load import load_oracle, load_policy_model
 from pplkit.oracle.pack import pack_zoo, strip_optimizer
 from pplkit.oracle.train import TrainConfig, load_config_file, read_run, train_oracle
 from pplkit.oracle.zoo import load_zoo
+from pplkit.oracle.zoo_models import load_oracle, load_policy_model
 from pplkit.storage.checksums import file_sha256
 
 pytestmark = pytest.mark.slow  # SAC training runs

@@ -18,8 +18,8 @@ from typer.testing import CliRunner
 from pplkit.cli.app import app
 from pplkit.envs import describe_env, episode_goal, make_env, step_success
 from pplkit.errors import PplkitError
-from pplkit.oracle.load import load_sac
 from pplkit.oracle.zoo import load_zoo
+from pplkit.oracle.zoo_models import load_sac
 from pplkit.record.journal import journal_dir
 from pplkit.record.recorder import (
     behaviour_from_model,

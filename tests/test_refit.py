@@ -22,9 +22,9 @@ from pplkit.build.recipe import load_recipe
 from pplkit.cli.app import app
 from pplkit.errors import PplkitError
 from pplkit.options import option_fields
-from pplkit.oracle.load import load_oracle
 from pplkit.oracle.refit import RefitConfig, refit_zoo
 from pplkit.oracle.zoo import ZOO_FILE, load_zoo
+from pplkit.oracle.zoo_models import load_oracle
 from pplkit.storage.checksums import file_sha256
 from pplkit.storage.h5 import open_h5, read_attr
 from pplkit.storage.labels import read_labels

@@ -217,12 +217,12 @@ def test_output_into_missing_folder_or_onto_folder(tmp_path):
 KILLED_WRITER = textwrap.dedent(
     """
     import sys, time, numpy as np
-    import pplkit.storage.h5 as h5
-    real = h5.array_sha256
+    import pplkit.storage.writer as writer
+    real = writer.array_sha256
     def slow(a):
         time.sleep(0.2)  # keep the writer inside the write while the test kills it
         return real(a)
-    h5.array_sha256 = slow
+    writer.array_sha256 = slow
     from tests.storage_helpers import random_rollouts
     from pplkit.storage.rollouts import write_rollouts
     r = random_rollouts("Pendulum-v1", episodes=2, max_steps=5)

@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 import torch
 
-import pplkit.storage.h5 as h5
+import pplkit.storage.sources as sources
 import pplkit.storage.views as views
+import pplkit.storage.writer as writer
 from pplkit.errors import DatasetFileError
 from pplkit.export.hdf5 import export_hdf5
 from pplkit.label.labeller import LabelConfig, ModelOracle, build_labels, label_rollouts
@@ -76,7 +77,7 @@ def test_write_h5_from_block_sources_equals_whole_arrays(tmp_path, monkeypatch):
     r = synthetic_rollouts(lengths=(300, 257, 90), episode_policy=(0, 0, 0), seed=5)
     arrays = r.to_arrays()
     whole = write_h5(tmp_path / "whole.h5", "rollouts", arrays, r.root_attrs(), command="c")
-    monkeypatch.setattr(h5, "WRITE_BLOCK_BYTES", 4096)  # many writes, not aligned to the 256-row chunks
+    monkeypatch.setattr(sources, "WRITE_BLOCK_BYTES", 4096)  # many writes, not aligned to the 256-row chunks
     T = r.n_steps
     sizes = [1, 200, 0, 55, 300, T - 556]
     steps = {k: v for k, v in arrays.items() if k.startswith("steps/")}
@@ -118,19 +119,19 @@ def test_a_source_with_the_wrong_number_of_rows_writes_nothing(tmp_path):
 def test_streamed_files_are_built_in_memory_only_when_small(tmp_path, monkeypatch):
     """Streamed writes go through the full-disk-safe direct path above STREAMED_IN_MEMORY_MAX_BYTES."""
     used = []
-    real = h5.h5_writer
+    real = writer.h5_writer
 
     def spy(tmp, final, size_hint, **kwargs):
         used.append((kwargs.get("streamed"), size_hint))
         return real(tmp, final, size_hint, **kwargs)
 
-    monkeypatch.setattr(h5, "h5_writer", spy)
+    monkeypatch.setattr(writer, "h5_writer", spy)
     r = synthetic_rollouts(lengths=(50, 40))
     write_rollouts(tmp_path / "a.h5", r)
     back = read_rollouts(tmp_path / "a.h5", lazy=True)
-    monkeypatch.setattr(h5, "STREAMED_IN_MEMORY_MAX_BYTES", 0)
+    monkeypatch.setattr(writer, "STREAMED_IN_MEMORY_MAX_BYTES", 0)
     images = []
-    monkeypatch.setattr(h5.h5py.File, "__init__", _recording_init(h5.h5py.File.__init__, images))
+    monkeypatch.setattr(writer.h5py.File, "__init__", _recording_init(writer.h5py.File.__init__, images))
     write_rollouts(tmp_path / "b.h5", back)
     back.close()
     assert used[0][0] is False and used[1][0] is True
@@ -218,8 +219,8 @@ def test_label_from_disk_equals_labelling_in_memory(tmp_path, model, monkeypatch
 
 def test_export_copies_steps_from_disk_with_the_in_memory_checksum(tmp_path, monkeypatch):
     files = write_dataset_files(tmp_path / "data", lengths=(300, 280, 310, 290, 260, 305))
-    monkeypatch.setattr(h5, "STREAMED_IN_MEMORY_MAX_BYTES", 0)  # the direct write path
-    monkeypatch.setattr(h5, "WRITE_BLOCK_BYTES", 2048)
+    monkeypatch.setattr(writer, "STREAMED_IN_MEMORY_MAX_BYTES", 0)  # the direct write path
+    monkeypatch.setattr(sources, "WRITE_BLOCK_BYTES", 2048)
     monkeypatch.setattr(views, "SLAB_ROWS", 100)
     result = export_hdf5(files.labels_path, tmp_path / "d.h5")
     arrays, attrs = read_arrays(tmp_path / "d.h5")
@@ -295,7 +296,7 @@ def _record(n: int, out: Path | None, steps: int = 100):
 
 
 def test_recording_to_a_file_streams_the_journal_and_equals_recording_in_memory(tmp_path, monkeypatch):
-    monkeypatch.setattr(h5, "WRITE_BLOCK_BYTES", 1000)  # several episodes' chunks per write, not aligned
+    monkeypatch.setattr(sources, "WRITE_BLOCK_BYTES", 1000)  # several episodes' chunks per write, not aligned
     on_disk = _record(9, tmp_path / "r.h5")
     in_memory = _record(9, None)
     assert on_disk.rollouts.lazy and not in_memory.rollouts.lazy
@@ -314,9 +315,9 @@ def test_recording_4x_the_episodes_to_a_file_does_not_take_4x_the_memory(tmp_pat
 
     # the constant bounds (8 MiB writes, 16 MiB file images, 256k-row checks) exceed these
     # small recordings: make them smaller, so what is left is what grows with the episodes
-    monkeypatch.setattr(h5, "WRITE_BLOCK_BYTES", 16 << 10, raising=False)
-    monkeypatch.setattr(h5, "STREAMED_IN_MEMORY_MAX_BYTES", 0, raising=False)
-    monkeypatch.setattr(h5, "IN_MEMORY_MAX_BYTES", 0)
+    monkeypatch.setattr(sources, "WRITE_BLOCK_BYTES", 16 << 10, raising=False)
+    monkeypatch.setattr(writer, "STREAMED_IN_MEMORY_MAX_BYTES", 0, raising=False)
+    monkeypatch.setattr(writer, "IN_MEMORY_MAX_BYTES", 0)
     monkeypatch.setattr(rollouts_mod, "CHECK_BLOCK_ROWS", 1024, raising=False)
     _record(2, tmp_path / "warm.h5", 400)  # imports and first-use allocations out of the way
     peaks = {}

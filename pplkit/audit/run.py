@@ -169,7 +169,7 @@ def audit_labels(labels_path: Path | str, oracle: Any, out: Path | str, config: 
     Args:
         labels_path: a labels file (its rollouts found from its provenance, or ``rollouts_path``)
             or a dataset file (self-contained).
-        oracle: a loaded oracle (:func:`pplkit.oracle.load.load_oracle`) of the rollouts' task;
+        oracle: a loaded oracle (:func:`pplkit.oracle.zoo_models.load_oracle`) of the rollouts' task;
             its actor is π*, its critic bootstraps the rollouts' last states.
         out: the folder for audit.json, segments.csv, pairs.csv and the plots.
         config: the audit's options (checked here).

@@ -355,7 +355,7 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
 
     def label(resumable: bool) -> None:
         from pplkit.label.labeller import label_rollouts
-        from pplkit.oracle.load import load_oracle
+        from pplkit.oracle.zoo_models import load_oracle
 
         oracle = load_oracle(label_zoo_dir, oracle_key) if needs_oracle else None
         for warning in off_target(zoo, [oracle_key]) if needs_oracle else []:  # the labeller, not only the behaviours

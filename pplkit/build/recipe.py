@@ -103,7 +103,7 @@ class Recipe:
 
     def train_config(self) -> Any:
         """The ``TrainConfig`` of the oracle stage (recipe env and seed unless overridden)."""
-        from pplkit.oracle.train import TrainConfig
+        from pplkit.oracle.config import TrainConfig
 
         options = {"env": self.env, "seed": self.seed, **{k: v for k, v in self.oracle.items() if k != "zoo"}}
         if "steps" not in options:
@@ -300,9 +300,7 @@ def check_recipe(recipe: Recipe) -> None:
         raise PplkitError(f"[record] policies of {where} must be a list of zoo ids or aliases", 'e.g. policies = ["0.2", "0.5"]')
     recipe.record_config().check()
     if recipe.zoo_path is None:
-        from pplkit.oracle.train import validate_config
-
-        validate_config(recipe.train_config())
+        recipe.train_config()  # a TrainConfig checks itself (ranges and cross-field rules) when built
     label = recipe.label_config()
     label.check()
     # cross-stage: a segment must fit in an episode, whose length is known before recording
@@ -314,7 +312,7 @@ def check_recipe(recipe: Recipe) -> None:
                           f"use segment_length ≤ {horizon}")
     recipe.export_config().check()
     if recipe.refit:
-        recipe.refit_config().check()
+        recipe.refit_config()  # a RefitConfig checks itself when built
     if recipe.images:
         check_images(recipe)
 

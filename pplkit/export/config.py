@@ -12,7 +12,7 @@ import dataclasses
 from typing import Any
 
 from pplkit.options import check_options, option
-from pplkit.storage.h5 import compression_or_none
+from pplkit.storage.chunking import COMPRESSION_NAMES, compression_or_none
 
 EXPORT_FORMATS = ("hdf5", "cpl", "pt", "minari")
 CPL_LAYOUTS = ("pairs", "segments")
@@ -41,7 +41,7 @@ class ExportConfig:
         help="Record N episodes each of a random policy and of the --oracle for the reference scores "
              "(default: take them from the rollouts' random/oracle episodes, else record 10).")
     reference_seed: int = option(0, seed=True, help="Seed of the reference episodes.")
-    compression: str | None = option(None, parse=compression_or_none, choices=("none", "gzip", "lzf"),
+    compression: str | None = option(None, parse=compression_or_none, choices=COMPRESSION_NAMES,
                                      help="HDF5 compression: none (default), gzip or lzf.")
     cpl_layout: str = option("pairs", flag="--layout", choices=CPL_LAYOUTS,
                              help="pairs: a-halves then b-halves, key 'label' (CPL mode comparison); "

@@ -130,11 +130,6 @@ def env_spec(desc: EnvDescription) -> Any:
     )
 
 
-def episode_buffers(r: Rollouts, frames: Frames | None = None) -> list[Any]:
-    """One Minari ``EpisodeBuffer`` per recorded episode, policy labels in its infos (see :func:`iter_episode_buffers`)."""
-    return list(iter_episode_buffers(r, frames))
-
-
 def image_observation_space(r: Rollouts, frames: Frames) -> Any:
     """``Dict(state=<observation space>, image=Box(0, 255, (H, W, 3), uint8))``."""
     import gymnasium as gym

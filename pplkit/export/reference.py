@@ -144,7 +144,7 @@ def _load_oracle(r: Rollouts, source: Any, key: str) -> Any:
     if not isinstance(source, (str, Path)):
         return source
     from pplkit.label.scores import check_oracle_spaces
-    from pplkit.oracle.load import load_oracle  # heavy import (SB3): only when the oracle must be run
+    from pplkit.oracle.zoo_models import load_oracle  # heavy import (SB3): only when the oracle must be run
 
     oracle = load_oracle(source, key=key, env=r.env)  # never unpickles; a bare zip gets the rollouts' spaces
     check_oracle_spaces(oracle.model, r)
@@ -158,7 +158,7 @@ def reference_scores(r: Rollouts, provenance: dict[str, Any], *, episodes: int |
     ``episodes=None`` takes each role from the rollouts where present, else records
     :data:`DEFAULT_EPISODES` episodes; ``episodes=N`` records N episodes of both roles.
     Oracle episodes need ``oracle``: a zoo folder, its zoo.json or a checkpoint zip (entry
-    ``oracle_policy``), or an already loaded :class:`pplkit.oracle.load.Oracle`; it is only
+    ``oracle_policy``), or an already loaded :class:`pplkit.oracle.zoo_models.Oracle`; it is only
     loaded if they are recorded. A role that cannot be had by default (no ``oracle``) is
     ``None`` with a note; asked for explicitly, it raises :class:`PplkitError`.
     """

@@ -80,7 +80,7 @@ from pplkit.label.truncation import describe as describe_tail
 from pplkit.options import check_options, option
 from pplkit.sizes import check_memory
 from pplkit.storage.atomic import claim_output
-from pplkit.storage.h5 import COMPRESSIONS, compression_or_none
+from pplkit.storage.chunking import COMPRESSION_NAMES, COMPRESSIONS, compression_or_none
 from pplkit.storage.labels import POLICY_LABEL_MODES, Labels, PolicyLabels, write_labels
 from pplkit.storage.paths import refuse_overlap
 from pplkit.storage.rollouts import Rollouts, read_checked_rollouts
@@ -91,7 +91,7 @@ MYOPIC_SUFFIX = "-myopic"
 
 
 class OracleLike(Protocol):
-    """What labelling needs of an oracle (:class:`pplkit.oracle.load.Oracle` has it)."""
+    """What labelling needs of an oracle (:class:`pplkit.oracle.zoo_models.Oracle` has it)."""
 
     id: str
     sha256: str
@@ -113,7 +113,7 @@ class ModelOracle:
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.alpha):
-            from pplkit.oracle.load import entropy_coefficient
+            from pplkit.oracle.zoo_models import entropy_coefficient
 
             self.alpha = entropy_coefficient(self.model)
 
@@ -155,7 +155,7 @@ class LabelConfig:
     policy_labels: str | None = option(None, help="Attach policy labels: true, pseudo or noisy.")
     policy_label_noise: float | None = option(None, low=0, help="σ of the Gaussian noise on log-probs (--policy-labels noisy).")
     batch_size: int = option(65536, positive=True, help="(state, action) pairs per critic forward pass.")
-    compression: str | None = option(None, parse=compression_or_none, choices=("none", "gzip", "lzf"),
+    compression: str | None = option(None, parse=compression_or_none, choices=COMPRESSION_NAMES,
                                      help="HDF5 compression: none (default), gzip or lzf.")
     truncation_tail: str = option(
         DEFAULT_TAIL, help="policy-regret's KL after a time limit: bootstrap (mean KL of the episode's last steps / "
@@ -304,7 +304,7 @@ def require_oracle(config: LabelConfig, oracle: Any, hint: str = ORACLE_HINT) ->
 
 
 def oracle_inputs(oracle: OracleLike | None) -> list[Path]:
-    """The paths an oracle was read from (:class:`pplkit.oracle.load.Oracle` ``inputs``, else its ``path``)."""
+    """The paths an oracle was read from (:class:`pplkit.oracle.zoo_models.Oracle` ``inputs``, else its ``path``)."""
     if oracle is None:
         return []
     paths = list(getattr(oracle, "inputs", ()) or ())
@@ -319,7 +319,7 @@ def load_label_oracle(config: LabelConfig, path: str | Path | None, oracle_polic
     when no score model of ``config`` reads the critic; refuses a missing ``path`` where one does."""
     if not require_oracle(config, path, hint):
         return None
-    from pplkit.oracle.load import load_oracle
+    from pplkit.oracle.zoo_models import load_oracle
 
     return load_oracle(path, key=oracle_policy)
 

@@ -26,7 +26,7 @@ import torch
 
 from pplkit.distributions import squashed_sample
 from pplkit.envs import EnvDescription, has_success_signal, make_env
-from pplkit.options import check_options, option
+from pplkit.options import CheckedConfig, option
 from pplkit.rollout import run_episodes
 from pplkit.sizes import check_memory
 
@@ -191,17 +191,16 @@ EVAL_BYTES_PER_EPISODE = 17
 
 
 @dataclasses.dataclass(frozen=True)
-class EvalConfig:
-    """The numbers of ``pplkit oracle eval``, with their ranges (the command line's option schema)."""
+class EvalConfig(CheckedConfig):
+    """The numbers of ``pplkit oracle eval``, with their ranges (the command line's option schema), checked when built."""
 
     episodes: int = option(20, positive=True, hint="pass a number ≥ 1", help="Episodes per policy.")
     seed: int = option(0, seed=True, help="Seed of the evaluation envs and action noise.")
     max_episode_steps: int | None = option(None, positive=True, hint="pass a number of steps ≥ 1",
                                            help="Episode time limit (default: the zoo's).")
 
-    def check(self) -> None:
-        """Refuse values out of range, and a count of episodes whose results would not fit in memory."""
-        check_options(self)
+    def check_rules(self) -> None:
+        """Refuse a count of episodes whose results would not fit in memory (the ranges are checked before)."""
         check_memory(f"--episodes {self.episodes}", self.episodes * EVAL_BYTES_PER_EPISODE, "pass fewer --episodes, e.g. 20")
 
 

@@ -306,12 +306,15 @@ def verify_on_heldout(
         return Verified(first.target, cp.step, first.value, first.episodes, float(cp.heldout["0"]),
                         cp.heldout_episodes, 0, min(len(order), max_attempts), False)
 
+    def hits(target: float | None) -> Callable[[float], bool]:
+        return lambda value: on_target(value, target, tolerance=tolerance, bar=bar)
+
     confirmed = _confirmed(list(cps.values()))
     verified_oracle = None
     if oracle is not None:
-        over = sorted((c for c in confirmed if float(c.confirm) >= bar - EPS),  # type: ignore[arg-type]
+        over = sorted((c for c in confirmed if hits(None)(float(c.confirm))),  # type: ignore[arg-type]
                       key=lambda c: (-float(c.confirm), -c.step))  # type: ignore[arg-type]
-        verified_oracle = tries(oracle, over, lambda v: v >= bar - EPS)
+        verified_oracle = tries(oracle, over, hits(None))
     out: list[Verified] = []
     for ch in chosen:
         if ch.target is not None and ch.target >= bar - EPS:
@@ -319,7 +322,16 @@ def verify_on_heldout(
                 out.append(dataclasses.replace(verified_oracle, target=ch.target))
             continue
         t = float(ch.target)  # type: ignore[arg-type]
-        near = sorted((c for c in confirmed if abs(float(c.confirm) - t) <= tolerance + EPS),  # type: ignore[arg-type]
+        near = sorted((c for c in confirmed if hits(t)(float(c.confirm))),  # type: ignore[arg-type]
                       key=lambda c: (abs(float(c.confirm) - t), c.step))  # type: ignore[arg-type]
-        out.append(tries(ch, near, lambda v, t=t: abs(v - t) <= tolerance + EPS))  # type: ignore[misc]
+        out.append(tries(ch, near, hits(t)))
     return out, verified_oracle
+
+
+def on_target(value: float, target: float | None, *, tolerance: float, bar: float) -> bool:
+    """Whether a success rate ``value`` is on ``target``: within ``tolerance`` of it, or at or over ``bar``
+    for the oracle (``target`` ``None``) and for a target at or over the bar. The one rule of "on target",
+    for the held-out check here and for the zoo's entries (:class:`pplkit.oracle.run.TrainingRun`)."""
+    if target is None or target >= bar - EPS:
+        return value >= bar - EPS
+    return abs(value - target) <= tolerance + EPS

@@ -40,7 +40,7 @@ def strip_optimizer(src: Path | str, dst: Path | str, *, env: EnvDescription | N
 
     ``env`` and ``architecture`` (the zoo's) are what the packed copy is checked against.
     """
-    from pplkit.oracle.load import load_sac
+    from pplkit.oracle.zoo_models import load_sac
 
     src, dst = Path(src), Path(dst)
     load_sac(src, env=env, architecture=architecture)  # a loadable SAC checkpoint (not a zip, a bomb, bad weights: refused)
@@ -100,7 +100,7 @@ def write_members(dst: Path | str, members: dict[str, bytes]) -> None:
 
 def _check_same_policy(original: Path, packed: Path, env: EnvDescription | None, architecture: Architecture | None) -> None:
     """Packed zip must load (pplkit's loader, no unpickling) and hold the same network weights."""
-    from pplkit.oracle.load import load_sac
+    from pplkit.oracle.zoo_models import load_sac
 
     with zipfile.ZipFile(original) as z:
         want = load_plain(z.read("policy.pth"))
@@ -139,7 +139,7 @@ def pack_zoo(
     refuse_overlap({"--out": [out, temp_folder_for(out)]}, {"the zoo it packs": zoo_files(zoo)})
     check_pack_output(out, force)
     paths = {e.path: zoo.checkpoint_path(e) for e in entries}  # inside the zoo; verifies every sha256 before writing
-    from pplkit.oracle.load import zoo_architecture
+    from pplkit.oracle.zoo_models import zoo_architecture
 
     architecture = zoo_architecture(zoo)
     with output_lock(out), replace_folder_via_temp(out, replace=force) as tmp:

@@ -56,7 +56,7 @@ import numpy as np
 
 from pplkit._version import __version__
 from pplkit.errors import PplkitError
-from pplkit.options import check_options, option
+from pplkit.options import CheckedConfig, option
 from pplkit.oracle.zoo import ZOO_FILE, Zoo, ZooEntry, load_zoo, refit_summary, write_zoo, zoo_inputs
 from pplkit.storage.atomic import output_lock, pid_alive
 from pplkit.storage.checksums import file_sha256
@@ -78,8 +78,8 @@ TD_DEFINITION = ("mean over transitions of (Q_i(s,a) - y)^2 per twin critic i, t
 
 
 @dataclasses.dataclass(frozen=True)
-class RefitConfig:
-    """Every option of ``pplkit oracle refit`` (and of a recipe's ``[refit]``) but its inputs and output.
+class RefitConfig(CheckedConfig):
+    """Every option of ``pplkit oracle refit`` (and of a recipe's ``[refit]``) but its inputs and output, checked when built.
 
     Attributes:
         steps: gradient steps of the critic refit (1 … 1,000,000).
@@ -112,9 +112,8 @@ class RefitConfig:
     num_envs: int = option(8, positive=True, high=64, help="Envs stepped together while collecting oracle episodes [8].")
     threads: int = option(1, positive=True, help="Torch CPU threads [1].")
 
-    def check(self) -> None:
-        """Raise :class:`PplkitError` for options out of range or that do not go together."""
-        check_options(self)
+    def check_rules(self) -> None:
+        """Raise :class:`PplkitError` for options that do not go together (the ranges are checked before)."""
         if self.online_share == 0 and self.online_steps is not None:
             raise PplkitError("online-steps needs an online share above 0", "drop --online-steps or pass --online-share 0.5")
 
@@ -317,7 +316,6 @@ def refit_zoo(
     gradient steps; ``notify`` gets one line per phase. Every check runs before any work, and
     nothing appears at ``out`` unless all of it succeeded.
     """
-    config.check()
     say = notify or (lambda line: None)
     zoo_dir = Path(zoo)
     paths = [Path(p) for p in rollouts]
@@ -348,8 +346,8 @@ def _refit(parent: Zoo, paths: list[Path], config: RefitConfig, say: Notify, pro
 
     from pplkit.oracle.checkpoint import read_checkpoint
     from pplkit.oracle.critic_fit import CriticFit, fit_critic, td_error
-    from pplkit.oracle.load import load_zoo_model, zoo_architecture
     from pplkit.oracle.transitions import Transitions, collect_oracle_transitions, rollouts_transitions
+    from pplkit.oracle.zoo_models import load_zoo_model, zoo_architecture
 
     t_start = time.perf_counter()
     entry = parent.oracle
@@ -401,7 +399,7 @@ def _refit(parent: Zoo, paths: list[Path], config: RefitConfig, say: Notify, pro
     t0 = time.perf_counter()
     after = {name: td_error(model, t, sac["gamma"], td_seed) for name, t in sets.items()}
     td_s += time.perf_counter() - t0
-    from pplkit.oracle.load import entropy_coefficient
+    from pplkit.oracle.zoo_models import entropy_coefficient
 
     tail = losses[-min(len(losses), 100):]
     record = {
@@ -445,7 +443,7 @@ def _refit(parent: Zoo, paths: list[Path], config: RefitConfig, say: Notify, pro
 def _write_zoo(parent: Zoo, out: Path, record: dict[str, Any], model: Any, entry: ZooEntry,
                parent_model: dict[str, Any], say: Notify) -> RefitResult:
     """Write the new zoo folder (module doc) through a temporary folder; returns it loaded back."""
-    from pplkit.oracle.load import load_oracle
+    from pplkit.oracle.zoo_models import load_oracle
 
     new_rel = _refit_path(entry, {e.path for e in parent.entries})
     with _folder_via_temp(out) as tmp:

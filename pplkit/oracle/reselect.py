@@ -15,15 +15,10 @@ from typing import Any
 from pplkit.envs import make_env
 from pplkit.errors import PplkitError
 from pplkit.options import option_fields
-from pplkit.oracle.train import (
-    RUN_FILE,
-    TrainConfig,
-    TrainReporter,
-    _policy_kwargs,
-    _Run,
-    read_run,
-    validate_config,
-)
+from pplkit.oracle.config import TrainConfig
+from pplkit.oracle.run import TrainingRun, TrainReporter
+from pplkit.oracle.run_folder import RUN_FILE, read_run
+from pplkit.oracle.train import policy_kwargs
 from pplkit.oracle.zoo import Zoo, load_zoo
 from pplkit.storage.atomic import output_lock
 from pplkit.threads import compute_threads
@@ -56,18 +51,17 @@ def reselect_run(
     if not stored.get("finished"):
         raise PplkitError(f"the run in {out} has not finished", f"finish it first: pplkit oracle train --resume --out {out}")
     config = TrainConfig.from_dict({**stored["config"], **overrides}, where=str(out / RUN_FILE))
-    desc, milestones = validate_config(config)
     reporter = reporter or TrainReporter()
     with output_lock(out / "run"), compute_threads(config.threads):
         from stable_baselines3 import SAC
 
         stored["config"] = config.to_dict()
         stored["commands"] = [*stored.get("commands", [stored.get("command")]), command]
-        run = _Run(config, out, desc, milestones, reporter, command, stored)
-        env = make_env(desc)
+        run = TrainingRun(config, out, reporter, command, stored)
+        env = make_env(run.desc)
         try:
             # only the architecture is used: saved checkpoints are loaded into it one by one
-            model = SAC("MlpPolicy", env, policy_kwargs=_policy_kwargs(config), seed=config.seed, device="cpu",
+            model = SAC("MlpPolicy", env, policy_kwargs=policy_kwargs(config), seed=config.seed, device="cpu",
                         learning_starts=config.learning_starts, buffer_size=1, verbose=0)
             run.select(model, int(stored.get("steps_done", 0)))
             run.write_run()

@@ -32,7 +32,7 @@ METRICS = ("success_rate", "mean_return")
 @dataclasses.dataclass(frozen=True)
 class ZooHeader:
     """The numbers at the top of zoo.json, with their ranges (entries: :class:`ZooEntry`; env:
-    :class:`pplkit.envs.EnvDescription`; config: :class:`pplkit.oracle.train.TrainConfig`'s ``net``)."""
+    :class:`pplkit.envs.EnvDescription`; config: :class:`pplkit.oracle.config.TrainConfig`'s ``net``)."""
 
     format: int = option(help="Version of the zoo.json layout.", low=1, high=1,
                          hint="this pplkit reads zoo.json format 1: re-create the zoo with this pplkit, or upgrade it")
@@ -284,7 +284,7 @@ def load_zoo(folder: Path | str) -> Zoo:
         env = EnvDescription.from_dict(data["env"], where=f"env of {path}")
         config = data.get("config")
         if isinstance(config, dict) and "net" in config:  # the layer sizes TrainConfig's schema allows
-            from pplkit.oracle.train import TrainConfig
+            from pplkit.oracle.config import TrainConfig
 
             options_from_mapping(TrainConfig, {"net": config["net"]}, f"config of {path}")
         seed = header.seed

@@ -15,7 +15,7 @@ from typing import Any
 from pplkit.envs import EnvDescription, describe_env, make_env
 from pplkit.errors import PplkitError
 from pplkit.options import check_options, option
-from pplkit.storage.h5 import COMPRESSIONS, compression_or_none
+from pplkit.storage.chunking import COMPRESSION_NAMES, COMPRESSIONS, compression_or_none
 from pplkit.storage.rollouts import POLICY_KINDS
 
 DEFAULT_NOISE = 0.3  # σ of CPL's rollout noise (gaussian-noise) and of the scripted expert's
@@ -59,7 +59,7 @@ class RecordConfig:
     max_episode_steps: int | None = option(None, positive=True, help="Time limit per episode (default: the env's).")
     num_envs: int = option(8, positive=True, help="Envs stepped together in this process, one batched forward per step.",
                            hint="pass --num-envs 8 (envs stepped together)")
-    compression: str | None = option(None, parse=compression_or_none, choices=("none", "gzip", "lzf"),
+    compression: str | None = option(None, parse=compression_or_none, choices=COMPRESSION_NAMES,
                                      help="HDF5 compression: none (default), gzip or lzf.")
     sim_state: bool = option(True, help="Store each step's simulator state (MuJoCo envs), so steps can be restored and "
                                         "rendered.")

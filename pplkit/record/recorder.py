@@ -244,10 +244,10 @@ def zoo_behaviours(
     ``scripted`` the task's scripted expert with noise ``sigma`` (``kind="scripted"``: every key must be it).
 
     Checkpoints stay inside the zoo folder and are verified against zoo.json's sha256, and
-    are read without unpickling (:func:`pplkit.oracle.load.load_zoo_model`); one model is
+    are read without unpickling (:func:`pplkit.oracle.zoo_models.load_zoo_model`); one model is
     loaded per checkpoint file even if several entries share it.
     """
-    from pplkit.oracle.load import load_zoo_model
+    from pplkit.oracle.zoo_models import load_zoo_model
 
     if kind == "random":
         raise PplkitError("--kind random needs no checkpoint", "pass --policies random instead")

@@ -30,6 +30,9 @@ from typing import Any
 import numpy as np
 
 from pplkit.errors import DatasetFileError, PplkitError
+from pplkit.storage.reader import read_arrays
+from pplkit.storage.views import close_views
+from pplkit.storage.writer import write_h5
 
 FRAME_KEYS = ("frames/image", "frames/step_index", "frames/final_image")
 
@@ -178,11 +181,9 @@ def check_frames(frames: Frames, n_steps: int | None = None) -> list[str]:
 def write_images(path: Path | str, frames: Frames, *, command: str | None = None) -> str:
     """Check and write an ``images`` file atomically; return its content checksum.
 
-    ``frames.image`` may be an array source (:func:`pplkit.storage.h5.is_source`), written
+    ``frames.image`` may be an array source (:func:`pplkit.storage.sources.is_source`), written
     block by block; ``frames.rollouts`` must name the rollouts file.
     """
-    from pplkit.storage.h5 import write_h5
-
     if not frames.rollouts.get("content_sha256"):
         raise ValueError("an images file must refer to its rollouts file (frames.rollouts)")
     problems = check_frames(frames)
@@ -197,9 +198,6 @@ def read_frames(path: Path | str, *, lazy: bool = True, kinds: tuple[str, ...] =
     ``lazy``: ``image`` stays on disk as a view (read per indexed frame); ``step_index`` is
     read into memory. Raises :class:`DatasetFileError` if the file is bad.
     """
-    from pplkit.storage.h5 import read_arrays
-    from pplkit.storage.rollouts import close_views
-
     arrays, attrs = read_arrays(path, kinds=kinds, names=list(FRAME_KEYS), lazy=("frames/image", "frames/final_image") if lazy else ())
     try:
         frames = Frames.from_arrays(arrays, attrs, path)

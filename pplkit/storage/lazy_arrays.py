@@ -1,7 +1,8 @@
 """Arrays of an HDF5 file read on demand: windows of rows without loading the array.
 
 The lazy loader (``pplkit.load(path, lazy=True)``) gathers a batch of ``n`` windows of
-``width`` consecutive rows (``n`` segments of ``L`` steps) from arrays that stay on disk.
+``width`` consecutive rows (``n`` segments of ``L`` steps) from arrays that stay on disk
+(:meth:`pplkit.storage.views.DiskArray.windows`, which reads through a :class:`WindowReader`).
 How fast that can be depends on how the array is stored:
 
 * **Unfiltered and laid out in order** (contiguous, which pplkit writes for uncompressed
@@ -173,9 +174,11 @@ class RowChunks:
         self.close()
 
 
-class OnDiskArray:
-    """One array of an open HDF5 file, read by windows of rows (see the module docstring).
+class WindowReader:
+    """How windows of rows of one dataset of an open HDF5 file are read (see the module docstring).
 
+    Not an array of its own: the on-disk array is :class:`pplkit.storage.views.DiskArray`,
+    whose :meth:`~pplkit.storage.views.DiskArray.windows` makes one of these per open file.
     ``shape``/``dtype`` as the dataset's; :meth:`windows` returns ``(n, width, *row)``
     (``(n, *row)`` for width 1); :meth:`rows` one slice; ``mapped`` says which path is used;
     ``cache_bytes`` bounds the decoded chunks kept for a chunked array that is not mapped.

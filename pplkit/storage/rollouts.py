@@ -21,10 +21,12 @@ import pandas as pd
 
 from pplkit.envs import EnvDescription
 from pplkit.errors import DatasetFileError, PplkitError
-from pplkit.storage.h5 import is_source, read_arrays, write_h5
 from pplkit.storage.images import Frames, check_frames
+from pplkit.storage.reader import read_arrays
+from pplkit.storage.sources import is_source
 from pplkit.storage.spaces import space_from_json, space_to_json
-from pplkit.storage.views import DiskArray
+from pplkit.storage.views import DiskArray, close_views
+from pplkit.storage.writer import write_h5
 
 # Rows per block of the consistency checks (check_rollouts) over per-step columns.
 CHECK_BLOCK_ROWS = 1 << 18
@@ -305,13 +307,6 @@ def check_rollouts(r: Rollouts) -> list[str]:
     return problems
 
 
-def close_views(arrays: dict[str, Any]) -> None:
-    """Close the files behind any on-disk views among ``arrays`` (they reopen on the next read)."""
-    for value in arrays.values():
-        if isinstance(value, DiskArray):
-            value.handle.close()
-
-
 def _readable(values: Any) -> bool:
     """Whether a column can be read back (an array or an on-disk view; not a write-only array source)."""
     return not is_source(values) or isinstance(values, DiskArray)
@@ -336,7 +331,7 @@ def write_rollouts(
 ) -> str:
     """Check and write a rollouts file atomically; return its content checksum.
 
-    Per-step arrays may be on-disk views or array sources (:func:`pplkit.storage.h5.is_source`):
+    Per-step arrays may be on-disk views or array sources (:func:`pplkit.storage.sources.is_source`):
     they are written block by block (per-step columns given as sources are not re-read by
     the checks: their writer builds them from the episode table). ``frames``: rendered
     frames of the steps (``record --render``), stored as ``frames/*`` with the ``render``

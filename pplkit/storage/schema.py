@@ -13,12 +13,14 @@ two in sync). Shapes use symbolic dimensions:
 File kinds: ``rollouts`` (``pplkit record``), ``labels`` (``pplkit label``), ``dataset``
 (``pplkit export hdf5``: rollouts + labels in one self-contained file) and ``images``
 (``pplkit render``: frames of a rollouts file's steps, referring to it by content checksum).
+:func:`resolve_dims` reads the sizes of the symbolic dimensions off a set of arrays' shapes.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import fnmatch
+from collections.abc import Mapping
 
 SCHEMA_VERSION = 1
 FILE_KINDS = ("rollouts", "labels", "dataset", "images")
@@ -235,3 +237,25 @@ def required_root_attrs(kind: str) -> tuple[str, ...]:
     if kind == "images":
         attrs += FRAME_ROOT_ATTRS + IMAGES_ROOT_ATTRS
     return tuple(attrs)
+
+
+def resolve_dims(shapes: Mapping[str, tuple[int, ...]]) -> tuple[dict[str, int], list[str]]:
+    """Sizes of the symbolic dimensions (``T``, ``obs_dim`` …) and every inconsistency found."""
+    dims: dict[str, int] = {}
+    problems: list[str] = []
+    for spec in ARRAYS:
+        for name in [n for n in shapes if spec.matches(n)]:
+            shape = shapes[name]
+            if len(shape) != len(spec.shape):
+                problems.append(f"{name}: expected shape {spec.shape}, found {tuple(shape)}")
+                continue
+            for symbol, size in zip(spec.shape, shape):
+                if symbol.isdigit():  # a fixed size (3 colour channels)
+                    if size != int(symbol):
+                        problems.append(f"{name}: dimension {len(dims)} is {size}, expected {symbol}")
+                    continue
+                if symbol in dims and dims[symbol] != size:
+                    problems.append(f"{name}: dimension {symbol} is {size}, other arrays say {dims[symbol]}")
+                else:
+                    dims.setdefault(symbol, int(size))
+    return dims, problems

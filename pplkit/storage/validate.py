@@ -1,5 +1,8 @@
 """``pplkit validate``: check a file against schema v1 and name every problem found.
 
+The checks the loader makes too (presence, dtype and size of the arrays, a dataset file's
+references) are :mod:`pplkit.storage.file_checks`'s, shared with :mod:`pplkit.loader`.
+
 Checks, in order: it opens as a safe pplkit file; root attributes; every array's presence,
 dtype, shape and declared size; consistent dimensions across arrays; each array's SHA-256
 against its ``sha256`` attribute and the file's ``content_sha256``; offsets and references
@@ -17,21 +20,16 @@ import numpy as np
 
 from pplkit.errors import DatasetFileError, PplkitError
 from pplkit.storage.checksums import array_sha256, content_sha256
-from pplkit.storage.h5 import (
-    check_declared_size,
-    list_arrays,
-    open_h5,
-    read_attr,
-    resolve_dims,
-)
+from pplkit.storage.file_checks import array_problem, dataset_references, missing_arrays
 from pplkit.storage.integrity import NAN_ALLOWED, nonfinite_problem  # noqa: F401 - the shared rule, re-exported
+from pplkit.storage.safe_open import list_arrays, open_h5, read_attr
 from pplkit.storage.schema import (
     FILE_KINDS,
     LABEL_KINDS,
     STEP_KINDS,
     required_root_attrs,
+    resolve_dims,
     spec_for,
-    specs_for_kind,
 )
 
 
@@ -86,11 +84,7 @@ def validate_file(path: Path | str) -> ValidationReport:
             if "policy_labels" in f:
                 group_attrs["policy_labels"] = {k: read_attr(f["policy_labels"], k) for k in f["policy_labels"].attrs.keys()}
             datasets = list_arrays(f)
-            for spec in specs_for_kind(kind):
-                if spec.is_required(kind) and "*" not in spec.name and spec.name not in datasets:
-                    problems.append(f"array {spec.name}: missing")
-            if kind in LABEL_KINDS and not any(n.startswith("scores/") for n in datasets):
-                problems.append("array scores/*: no score arrays")
+            problems.extend(missing_arrays(datasets, kind))
             checksums: dict[str, str] = {}
             for name, ds in datasets.items():
                 spec = spec_for(name)
@@ -99,16 +93,10 @@ def validate_file(path: Path | str) -> ValidationReport:
                     continue
                 is_str = spec.dtype == "str"
                 try:
-                    import h5py
-
-                    dtype_ok = (h5py.check_string_dtype(ds.dtype) is not None) if is_str else ds.dtype == np.dtype(spec.dtype)
-                    if not dtype_ok:
-                        problems.append(f"array {name}: dtype {ds.dtype}, expected {spec.dtype}")
+                    bad_array = array_problem(ds, name, spec)
+                    if bad_array is not None:
+                        problems.append(bad_array)
                         continue
-                    if ds.ndim != len(spec.shape):
-                        problems.append(f"array {name}: shape {ds.shape}, expected {len(spec.shape)} dimensions {spec.shape}")
-                        continue
-                    check_declared_size(ds, name)
                     data = _read_dataset(ds, is_str)
                 except DatasetFileError as exc:
                     problems.append(exc.what)
@@ -164,7 +152,8 @@ def _semantic_problems(kind: str, arrays: dict[str, np.ndarray], attrs: dict[str
             labels = Labels.from_arrays(arrays, attrs, group_attrs, path)
             problems.extend(check_labels(labels))
         if kind == "dataset" and not problems:
-            problems.extend(_segment_bounds(arrays))
+            problems.extend(dataset_references(arrays, {n: tuple(a.shape) for n, a in arrays.items()},
+                                               int(attrs.get("segment_length") or 0)))
         if kind == "dataset" and not problems and frames is not None:
             problems.extend(_frames_cover_segments(frames, arrays))
     except PplkitError as exc:
@@ -187,21 +176,3 @@ def _frames_cover_segments(frames: Any, arrays: dict[str, np.ndarray]) -> list[s
         return [f"frames/step_index: {bad.size} of {len(rows)} segments have steps without frames "
                 f"(first: segment {int(bad[0])})"]
     return []
-
-
-def _segment_bounds(arrays: dict[str, np.ndarray]) -> list[str]:
-    """Segments of a dataset file lie inside their episodes and point at the right rows."""
-    episode = arrays["segments/episode"].astype(np.int64)
-    E = len(arrays["episodes/offset"])
-    if episode.size and (episode.min() < 0 or episode.max() >= E):
-        return [f"segments/episode: refers to episode rows outside 0..{E - 1}"]
-    start = arrays["segments/start"].astype(np.int64)
-    length = arrays["segments/length"].astype(np.int64)
-    problems = []
-    if np.any(start + length > arrays["episodes/length"][episode]):
-        problems.append("segments/start: a segment runs past the end of its episode")
-    if np.any(arrays["segments/step_index"] != arrays["episodes/offset"][episode] + start):
-        problems.append("segments/step_index: differs from episodes/offset[episode] + start")
-    if np.any(arrays["segments/policy"] != arrays["episodes/policy"][episode]):
-        problems.append("segments/policy: differs from the policy of the segment's episode")
-    return problems

@@ -6,12 +6,17 @@ integer array of any shape (read as a few contiguous slabs of at most
 :data:`SLAB_ROWS` rows and :data:`SLAB_BYTES` bytes around the sorted rows, so a batch of
 nearby steps is one read) or a boolean mask. ``blocks()`` yields the rows in order, a block
 at a time (at most :data:`SLAB_BYTES`), which makes a view an array source of
-:func:`pplkit.storage.h5.write_h5` (a file copied into another block by block).
-``np.asarray(view)`` reads it all, for code that needs the whole array.
+:func:`pplkit.storage.writer.write_h5` (a file copied into another block by block).
+``np.asarray(view)`` reads it all, for code that needs the whole array. ``windows(starts,
+width)`` gathers windows of consecutive rows, the loader's batches (memory-mapped where the
+array is uncompressed and laid out in order: :mod:`pplkit.storage.lazy_arrays`). It is the
+one class of an array on disk: the rollouts of ``read_rollouts(lazy=True)``, the steps an
+export copies and the lazy loader's arrays are all ``DiskArray`` s.
 
-The views of one file share one :class:`FileHandle`, opened (with :func:`~pplkit.storage.h5.open_h5`'s
+The views of one file share one :class:`FileHandle`, opened (with :func:`~pplkit.storage.safe_open.open_h5`'s
 checks) on the first read and closed by :meth:`FileHandle.close` or when the last view goes;
-a pickled view (an executor sharing it) carries only the path and reopens it.
+a pickled view (an executor sharing it) carries only the path and reopens it;
+:func:`close_views` closes the files behind the views among a mapping of arrays.
 """
 
 from __future__ import annotations
@@ -24,6 +29,10 @@ from typing import Any
 
 import h5py
 import numpy as np
+
+from pplkit.errors import DatasetFileError
+from pplkit.storage.lazy_arrays import WindowReader
+from pplkit.storage.safe_open import open_h5
 
 # Rows per read of blocks() and at most per slab of an indexed read.
 SLAB_ROWS = 1 << 16
@@ -51,8 +60,6 @@ class FileHandle:
         """The open file."""
         with self._lock:
             if self._file is None:
-                from pplkit.storage.h5 import open_h5
-
                 stack = contextlib.ExitStack()
                 self._file = stack.enter_context(open_h5(self.path, self.kinds))
                 self._stack = stack
@@ -91,11 +98,20 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
             kwargs["out"] = tuple(np.asarray(x) if isinstance(x, DiskArray) else x for x in kwargs["out"])
         return getattr(ufunc, method)(*inputs, **kwargs)
 
-    def __init__(self, handle: FileHandle, name: str, shape: tuple[int, ...], dtype: Any) -> None:
+    def __init__(self, handle: FileHandle, name: str, shape: tuple[int, ...], dtype: Any,
+                 cache_bytes: int = 64 << 20) -> None:
         self.handle = handle
         self.name = name
         self.shape = tuple(int(n) for n in shape)
         self.dtype = np.dtype(dtype)
+        self.cache_bytes = int(cache_bytes)  # decoded chunks :meth:`windows` may keep (a compressed array)
+        self._reader: WindowReader | None = None
+        self._reader_file: h5py.File | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_reader"] = state["_reader_file"] = None  # a memory map and decoded chunks stay in their process
+        return state
 
     # ---- array-like attributes
     @property
@@ -125,8 +141,6 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
 
     def _read(self, key: Any) -> np.ndarray:
         """``dataset[key]``; a damaged file raises :class:`~pplkit.errors.DatasetFileError`, as reading it whole would."""
-        from pplkit.errors import DatasetFileError
-
         try:
             return self._ds[key]
         except DatasetFileError:
@@ -182,6 +196,40 @@ class DiskArray(np.lib.mixins.NDArrayOperatorsMixin):
             out = self.take(index)
         return out[(slice(None), *rest)] if rest and np.ndim(out) else (out[rest] if rest else out)
 
+    # ---- windows of rows (the loader's batches)
+    @property
+    def window_reader(self) -> WindowReader:
+        """How :meth:`windows` reads (:class:`pplkit.storage.lazy_arrays.WindowReader`), made once per open file."""
+        f = self.handle.file
+        if self._reader is None or self._reader_file is not f:
+            self._reader = WindowReader(f[self.name], self.handle.path, self.cache_bytes)
+            self._reader_file = f
+        return self._reader
+
+    def windows(self, starts: np.ndarray, width: int) -> np.ndarray:
+        """Rows ``starts[i] … starts[i] + width − 1`` for each ``i``: ``(n, width, *row)``, or ``(n, *row)`` if width 1.
+
+        Read through a memory map where the array is uncompressed and in order, else through
+        a bounded cache of decoded chunks (:mod:`pplkit.storage.lazy_arrays`).
+        """
+        return self.window_reader.windows(starts, width)
+
+    @property
+    def mapped(self) -> bool:
+        """Whether :meth:`windows` reads through a memory map (else through HDF5 or raw chunk reads)."""
+        return self.window_reader.mapped
+
+    @property
+    def raw_chunks(self) -> bool:
+        """Whether :meth:`windows` reads rows as raw deflated chunks (one frame a chunk)."""
+        return self.window_reader.raw_chunks
+
+    def release(self) -> None:
+        """Drop what :meth:`windows` keeps (memory map, decoded chunks); the file handle stays as it is."""
+        if self._reader is not None:
+            self._reader.close()
+        self._reader = self._reader_file = None
+
     def astype(self, dtype: Any, copy: bool = True) -> np.ndarray:
         """The whole array, read and cast."""
         return np.asarray(self).astype(dtype, copy=copy)
@@ -221,3 +269,10 @@ def gather(array: Any, rows: np.ndarray, dtype: Any = None) -> np.ndarray:
     """``array[rows]`` as an ndarray for an in-memory array or a :class:`DiskArray` (reads only those rows)."""
     out = array.take(rows) if isinstance(array, DiskArray) else np.asarray(array)[rows]
     return out if dtype is None else np.asarray(out, dtype=dtype)
+
+
+def close_views(arrays: dict[str, Any]) -> None:
+    """Close the files behind any on-disk views among ``arrays`` (they reopen on the next read)."""
+    for value in arrays.values():
+        if isinstance(value, DiskArray):
+            value.handle.close()

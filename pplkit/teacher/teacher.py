@@ -108,7 +108,7 @@ class Teacher:
 
     Args:
         config: the options of ``pplkit label`` (checked here; a bad one raises :class:`PplkitError`).
-        oracle: what ``pplkit label --oracle`` loads (:func:`pplkit.oracle.load.load_oracle`,
+        oracle: what ``pplkit label --oracle`` loads (:func:`pplkit.oracle.zoo_models.load_oracle`,
             or :class:`pplkit.label.labeller.ModelOracle` around an in-memory SB3 SAC);
             ``None`` for ``--score reward`` alone.
         env: the environment the queries come from (``None``: the oracle's, if it knows it).
