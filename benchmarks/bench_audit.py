@@ -98,7 +98,7 @@ def main() -> None:
     from pplkit.envs import describe_env
     from pplkit.label.monte_carlo import ActorWeights, run_value_job, segment_states, value_jobs
     from pplkit.oracle.load import load_oracle
-    from pplkit.record.recorder import record_rollouts, scripted_behaviour
+    from pplkit.record import RecordConfig, record_rollouts, scripted_behaviour
     from pplkit.storage.rollouts import read_rollouts
 
     oracle = load_oracle(oracles_dir() / TASK)
@@ -106,7 +106,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="pplkit-bench-audit-") as tmp:
         desc = describe_env(TASK, max_episode_steps=200)
         path = Path(tmp) / "rollouts.h5"
-        record_rollouts(desc, scripted_behaviour(desc, sigma=0.3), episodes=2, seed=0, num_envs=2, out=path)
+        record_rollouts(RecordConfig(policies=("scripted",), episodes=2, seed=0, num_envs=2), desc,
+                        scripted_behaviour(desc, sigma=0.3), out=path)
         r = read_rollouts(path)
         starts = np.linspace(0, r.n_steps - 2, args.states).astype(np.int64)
         states = segment_states(r, starts, 1)

@@ -215,8 +215,8 @@ def bare_rounds(model, pairs: int, batch: int = BARE_BATCH) -> Usage:
 
 def pass_rounds(model, alpha: float, rollouts, steps: np.ndarray, config) -> Usage:
     """The critic pass of ``pplkit label`` at ``steps``: :func:`evaluate_values`, as ``estimate_steps`` calls it, timed."""
+    from pplkit.actions import ActionScaler
     from pplkit.label.critic import evaluate_values
-    from pplkit.record.policies import ActionScaler
 
     unit = ActionScaler(rollouts.action_space).scale(rollouts.actions)
     with Meter(len(steps) * (config.value_samples + 1)) as m:

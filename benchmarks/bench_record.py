@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     from stable_baselines3 import SAC
 
     from pplkit.envs import describe_env, make_env
-    from pplkit.record.recorder import behaviour_from_model, record_rollouts
+    from pplkit.record import RecordConfig, behaviour_from_model, record_rollouts
 
     torch.set_num_threads(1)  # all loops alike (the recorder pins one thread itself)
     model = SAC("MlpPolicy", make_env(describe_env(args.task, seed=args.seed)), buffer_size=1, seed=args.seed, device="cpu")
@@ -102,8 +102,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ours, e2e = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.rounds):
-            result = record_rollouts(args.task, behaviour, episodes=args.episodes, seed=args.seed + i,
-                                     num_envs=args.num_envs, out=Path(tmp) / f"bench{i}.h5")
+            config = RecordConfig(policies=("bench",), episodes=args.episodes, seed=args.seed + i, num_envs=args.num_envs)
+            result = record_rollouts(config, args.task, behaviour, out=Path(tmp) / f"bench{i}.h5")
             ours.append((result.steps_per_s, result.recorded_steps / result.loop_cpu_seconds))
             e2e.append(result.rollouts.n_steps / result.seconds)
             raws.append(raw_loop(args.task, n_raw, args.seed))

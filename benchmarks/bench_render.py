@@ -111,7 +111,7 @@ def main() -> None:
         args.episodes, args.steps = 4, 100
 
     from pplkit.envs import describe_env
-    from pplkit.record.recorder import record_rollouts, scripted_behaviour
+    from pplkit.record import RecordConfig, record_rollouts, scripted_behaviour
     from pplkit.render.backend import choose_backend
     from pplkit.render.frames import RenderSettings
     from pplkit.render.rollouts import render_rollouts
@@ -125,8 +125,8 @@ def main() -> None:
         folder = Path(tmp)
         desc = describe_env("button-press-v3", max_episode_steps=args.steps)
         rollouts = folder / "rollouts.h5"
-        record_rollouts(desc, scripted_behaviour(desc, sigma=0.3), episodes=args.episodes, seed=0, num_envs=2,
-                        out=rollouts)
+        record_rollouts(RecordConfig(policies=("scripted",), episodes=args.episodes, seed=0, num_envs=2), desc,
+                        scripted_behaviour(desc, sigma=0.3), out=rollouts)
         settings = RenderSettings(size=args.size, camera=args.camera, fast=True, backend=backend)
         for _ in range(args.rounds):  # alternating, so that a busier minute of a shared machine hits all three
             with worker_pool(1, backend) as pool:

@@ -93,7 +93,7 @@ def main() -> int:
     from pplkit.envs import describe_env
     from pplkit.label.critic import CriticConfig, evaluate_kl
     from pplkit.oracle.load import entropy_coefficient
-    from pplkit.record.recorder import behaviour_from_model, random_behaviour, record_rollouts
+    from pplkit.record import RecordConfig, behaviour_from_model, random_behaviour, record_rollouts
 
     steps = args.train_steps or (4000 if args.quick else 8000)
     episodes = args.episodes or (4 if args.quick else 12)
@@ -107,8 +107,9 @@ def main() -> int:
     behaviours.append(behaviour_from_model(oracle, "gaussian-noise", policy_id=f"sac-step{steps}-oracle", sigma=0.3))
     behaviours.append(random_behaviour(oracle.action_space))
     t0 = time.perf_counter()
-    rec = record_rollouts(describe_env("Pendulum-v1"), behaviours, episodes=episodes, seed=args.seed + 1,
+    config = RecordConfig(policies=tuple(b.record.id for b in behaviours), episodes=episodes, seed=args.seed + 1,
                           max_episode_steps=args.long, num_envs=4)
+    rec = record_rollouts(config, describe_env("Pendulum-v1"), behaviours)
     r = rec.rollouts
     assert np.all(r.episode_length == args.long) and not r.episode_terminated.any()
     kl = evaluate_kl(oracle, r, np.arange(r.n_steps), CriticConfig(gamma=args.gamma, kl_samples=64, seed=args.seed))

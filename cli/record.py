@@ -17,7 +17,8 @@ from pplkit.options import options_from_mapping
 from pplkit.oracle.zoo import zoo_inputs
 from pplkit.record.config import RecordConfig, resolve_behaviours
 from pplkit.record.journal import journal_dir
-from pplkit.record.recorder import RecordProgress, record_rollouts
+from pplkit.record.loop import RecordProgress
+from pplkit.record.recorder import record_rollouts
 from pplkit.storage.paths import refuse_overlap
 
 console = Console()
@@ -43,7 +44,6 @@ def record(
     Example: pplkit record --policy scripted --env button-press-v3 --episodes 10 --render 64 --camera corner --out rollouts.h5
     """
     config = RecordConfig(**{"policies": (), **options_from_mapping(RecordConfig, options or {}, "the command line", flags=True)})
-    config.check()
     frames = None
     if camera is not None and render is None:
         raise PplkitError("--camera applies to --render", "add --render 64, or drop --camera")
@@ -92,11 +92,7 @@ def record(
         bar.update(task_id, completed=done, rate=rate, success=success)
 
     try:
-        result = record_rollouts(
-            desc, behaviours, episodes=episodes, steps=steps, seed=config.seed, max_episode_steps=config.max_episode_steps,
-            num_envs=config.num_envs, out=out, resume=resume, compression=config.compression,
-            progress=on_progress, sim_state=config.sim_state, frames=frames,
-        )
+        result = record_rollouts(config, desc, behaviours, out=out, resume=resume, progress=on_progress, frames=frames)
         if started:
             bar.update(task_id, completed=total)
     finally:

@@ -33,8 +33,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from pplkit.actions import ActionScaler
 from pplkit.label import LabelConfig
-from pplkit.record.policies import ActionScaler, make_policy
+from pplkit.record.policies import make_policy
 from pplkit.teacher import SegmentPairs, Teacher, load_teacher
 from pplkit.teacher.selection import disagreement, uniform
 

@@ -1,7 +1,7 @@
 """Action distributions of the behaviour kinds: sampling, log-density and KL, in one place.
 
 Every function works in the policy's [−1, 1] action units (SB3's convention); the Jacobian
-of the map to env units is the caller's (:class:`pplkit.record.policies.ActionScaler`).
+of the map to env units is the caller's (:class:`pplkit.actions.ActionScaler`).
 The kinds of docs/RECORDING.md and what each has:
 
 * **squashed Gaussian** (``sac``): a = tanh(x), x ~ N(μ, σ²) per dimension. Sample

@@ -186,6 +186,16 @@ def _unpack(hint: Any) -> tuple[type, bool, type | None]:
 _WORDS = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
 
 
+def comma_items(text: str) -> list[str]:
+    """The items of a comma list as users write it: ``"0.2, 0.5,,oracle"`` → ``["0.2", "0.5", "oracle"]``.
+
+    The one parser of a list given as text: a tuple option's value (``--policy 0.2,0.5``, each
+    repeat of the flag joined into one list first) and the policy keys of the commands that take
+    ``--policy`` without a config (``pplkit.cli.policies``).
+    """
+    return [v.strip() for v in text.split(",") if v.strip()]
+
+
 def _convert(field: OptionField, value: Any) -> Any:
     """``value`` as the field's type; raises ``ValueError`` saying what was expected (``is not …``).
 
@@ -198,7 +208,7 @@ def _convert(field: OptionField, value: Any) -> Any:
     if field.kind is tuple:
         what = f"a list of {_WORDS[field.item].removeprefix('an ').removeprefix('a ')}s"  # type: ignore[index]
         if isinstance(value, str):
-            items: Any = [v.strip() for v in value.split(",") if v.strip()]
+            items: Any = comma_items(value)
             parse = True
         elif isinstance(value, (list, tuple)):
             items, parse = value, False
@@ -331,4 +341,5 @@ class CheckedConfig:
 
 
 __all__ = ["INT_MAX", "INT_MIN", "SEED_HINT", "SEED_MAX",
-           "CheckedConfig", "OptionField", "OptionInfo", "check_options", "option", "option_fields", "options_from_mapping"]
+           "CheckedConfig", "OptionField", "OptionInfo", "check_options", "comma_items", "option", "option_fields",
+           "options_from_mapping"]

@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # The parts, lowest first. "core": modules every stage may use (errors, env descriptions,
 # the executor interface, sizes, data paths, the version).
 CORE = {"pplkit._version", "pplkit.errors", "pplkit.envs", "pplkit.sizes", "pplkit.executor", "pplkit.data",
-        "pplkit.distributions", "pplkit.threads", "pplkit.options", "pplkit.rollout"}
+        "pplkit.distributions", "pplkit.threads", "pplkit.options", "pplkit.episodes", "pplkit.actions"}
 STAGE_PACKAGES = ("storage", "oracle", "record", "render", "label", "audit", "export", "build", "teacher", "human")
 ALLOWED: dict[str, set[str]] = {
     "core": {"core"},

@@ -87,20 +87,26 @@ def test_plot_makes_its_own_folder_but_not_missing_parents_like_every_writer(fil
 
 
 def test_policies_are_named_the_same_way_in_every_command(tmp_path):
-    """``--policy`` repeated, or a comma list, or ``--policies``: the same recording, bit for bit."""
+    """``--policy`` repeated, or a comma list, or ``--policies``: the same keys, in order, and the same recording."""
     from pplkit.storage.h5 import open_h5
 
-    base = ["record", "--env", "button-press-v3", "--episodes", "1", "--max-episode-steps", "5", "--seed", "3", "--no-sim-state"]
     forms = {"repeated": ["--policy", "random", "--policy", "scripted"], "comma": ["--policy", "random,scripted"],
-             "plural": ["--policies", "random,scripted"]}
+             "plural": ["--policies", "random,scripted"], "spaced": ["--policies", " random, ,scripted "]}
+    for name, form in forms.items():  # parsed, then refused before any env is built: the error names the keys
+        result = runner.invoke(app, ["record", "--episodes", "1", *form, "--out", str(tmp_path / f"{name}.h5")])
+        assert result.exit_code == 2, (name, result.output)
+        assert result.output.startswith("error: --policy random,scripted without --zoo needs an environment"), result.output
+    base = ["record", "--env", "Pendulum-v1", "--episodes", "1", "--max-episode-steps", "5", "--seed", "3"]
     digests = {}
-    for name, form in forms.items():
+    for name, form in {"singular": ["--policy", "random"], "plural": ["--policies", "random"]}.items():
         out = tmp_path / f"{name}.h5"
         result = runner.invoke(app, [*base, *form, "--out", str(out)])
         assert result.exit_code == 0, result.output
         with open_h5(out) as f:
-            digests[name] = (str(f.attrs["content_sha256"]), int(f.attrs["n_episodes"]))
-    assert len(set(digests.values())) == 1 and digests["comma"][1] == 2
+            digests[name] = (str(f.attrs["content_sha256"]), int(f.attrs["n_episodes"]), int(f.attrs["n_steps"]))
+    assert digests["singular"] == digests["plural"] and digests["plural"][1:] == (1, 5)
+    twice = runner.invoke(app, [*base, "--policy", "random", "--policies", "random", "--out", str(tmp_path / "twice.h5")])
+    assert twice.exit_code == 2 and twice.output.startswith("error: policy 'random' is listed twice"), twice.output
     missing = runner.invoke(app, [*base, "--out", str(tmp_path / "none.h5")])
     assert missing.exit_code == 2 and missing.output.startswith("error: no policy given")
     tree = command_tree()

@@ -11,6 +11,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from pplkit.actions import ActionScaler
 from pplkit.errors import PplkitError
 from pplkit.label.analysis import axis_label, kl_share, plot_labels, score_axis
 from pplkit.label.critic import CriticConfig, evaluate_kl, evaluate_kl_pair, evaluate_values
@@ -20,7 +21,6 @@ from pplkit.label.labeller import LabelConfig, ModelOracle, label_rollouts
 from pplkit.label.scores import POLICY_REGRET_PARTS, compute_scores
 from pplkit.label.segments import Segments, sample_segments
 from pplkit.options import options_from_mapping
-from pplkit.record.policies import ActionScaler
 from pplkit.storage.labels import check_labels, read_labels, write_labels
 from pplkit.storage.rollouts import write_rollouts
 from pplkit.storage.validate import validate_file

@@ -10,9 +10,9 @@ import pytest
 import torch
 from stable_baselines3 import SAC
 
+from pplkit.actions import ActionScaler
 from pplkit.errors import PplkitError
 from pplkit.record.policies import (
-    ActionScaler,
     CallablePolicy,
     DeterministicPolicy,
     GaussianNoisePolicy,
@@ -111,6 +111,28 @@ def test_saturated_action_scores_like_sb3():
     lp = policy.log_prob(OBS[:4], actions)
     np.testing.assert_allclose(lp, sb3_log_prob(UNIT, OBS[:4], actions), rtol=1e-5)
     assert np.all(np.isfinite(lp))
+
+
+def test_next_to_saturation_the_label_is_the_density_of_the_stored_action_not_of_sb3s_rescaled_one():
+    """docs/RECORDING.md: in a [-1, 1] Box the label is SB3's log_prob of the action as stored; SB3's
+    ``scale_action`` (2·((a+1)/2) − 1 in float32) moves an action within 2e-5 of ±1, and the inverse
+    tanh magnifies that, so SB3's own recomputation through it is off there and ours is not."""
+    policy = SACPolicy(UNIT)
+    obs = OBS[:1]
+    mean, log_std = policy.dist_params(obs)
+    actions = np.array([[-0.98984027, 0.99999946, -0.9643643]], np.float32)  # a saturated dimension, from the demo
+    ours = policy.score(actions, mean, log_std)
+    with torch.no_grad():
+        dist = UNIT.actor.action_dist.proba_distribution(torch.as_tensor(mean), torch.as_tensor(log_std))
+        as_stored = dist.log_prob(torch.as_tensor(actions)).numpy()
+    rescaled = sb3_log_prob(UNIT, obs, actions)
+    assert UNIT.policy.scale_action(actions)[0, 1] != actions[0, 1]  # SB3's affine map is not the identity here
+    a, m, s = actions.astype(np.float64), mean.astype(np.float64), np.exp(log_std.astype(np.float64))
+    exact = ((-0.5 * ((np.arctanh(a) - m) / s) ** 2 - np.log(s) - 0.5 * math.log(2 * math.pi)).sum(1)
+             - np.log(1 - a**2 + 1e-6).sum(1))
+    np.testing.assert_allclose(ours, as_stored, atol=1e-5)
+    np.testing.assert_allclose(ours, exact, atol=2e-4)
+    assert abs(float(rescaled[0] - exact[0])) > 10 * abs(float(ours[0] - exact[0]))
 
 
 def test_same_generator_seed_same_actions():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -20,20 +21,18 @@ from pplkit.envs import describe_env, episode_goal, make_env, step_success
 from pplkit.errors import PplkitError
 from pplkit.oracle.load import load_sac
 from pplkit.oracle.zoo import load_zoo
+from pplkit.record.behaviours import behaviour_from_model, callable_behaviour, random_behaviour, zoo_behaviours
+from pplkit.record.config import RecordConfig
 from pplkit.record.journal import journal_dir
-from pplkit.record.recorder import (
-    behaviour_from_model,
-    callable_behaviour,
-    episode_streams,
-    random_behaviour,
-    record_rollouts,
-    zoo_behaviours,
-)
+from pplkit.record.recorder import record_rollouts
+from pplkit.record.seeding import episode_streams
 from pplkit.storage.checksums import array_sha256, file_sha256
 from pplkit.storage.rollouts import read_rollouts
 from tests.fixtures_zoo import make_zoo
 
-pytestmark = pytest.mark.slow  # Meta-World recordings and SIGKILLed resumes
+# The recorder's own logic (determinism, steps mode, resume, the Python API, its refusals) runs in
+# the fast lane on Pendulum-v1 with untrained tiny SACs and a few short episodes; the Meta-World
+# recording and the SIGKILLed subprocess are marked slow.
 
 runner = CliRunner()
 LOG2 = math.log(2.0)  # Pendulum's Box is [-2, 2]: log |d a_env / d a_unit| per dimension
@@ -45,6 +44,11 @@ def error_lines(result) -> list[str]:
 
 def arrays_sha(r) -> dict[str, str]:
     return {name: array_sha256(a) for name, a in r.to_arrays().items()}
+
+
+def config(*policies: str, **options) -> RecordConfig:
+    """A recording's config: ``policies`` (default ``random``) and the given options."""
+    return RecordConfig(policies=policies or ("random",), **options)
 
 
 @pytest.fixture(scope="module")
@@ -132,9 +136,9 @@ def test_two_policies_gaussian_noise_ids_per_episode_and_step(zoo, tmp_path):
 def test_same_seed_identical_arrays_other_seed_differs(zoo):
     behaviours = zoo_behaviours(zoo, ["0.2", "random"], kind="sac")
     kw = dict(episodes=3, max_episode_steps=30, num_envs=2)
-    a = record_rollouts(zoo.env, behaviours, seed=11, **kw).rollouts
-    b = record_rollouts(zoo.env, behaviours, seed=11, **kw).rollouts
-    c = record_rollouts(zoo.env, behaviours, seed=12, **kw).rollouts
+    a = record_rollouts(config("0.2", "random", seed=11, **kw), zoo.env, behaviours).rollouts
+    b = record_rollouts(config("0.2", "random", seed=11, **kw), zoo.env, behaviours).rollouts
+    c = record_rollouts(config("0.2", "random", seed=12, **kw), zoo.env, behaviours).rollouts
     assert arrays_sha(a) == arrays_sha(b)
     assert array_sha256(a.observations) != array_sha256(c.observations)
     assert a.policy_ids() == [zoo.get("0.2").id, "random"]
@@ -151,23 +155,90 @@ def test_a_shipped_zoo_records_the_same_arrays_wherever_pplkit_is_installed(zoo,
         shutil.copytree(zoo.folder, data / "oracles" / "pendulum")
         monkeypatch.setenv("PPLKIT_DATA", str(data))
         shipped = load_zoo(data / "oracles" / "pendulum")
-        r = record_rollouts(shipped.env, zoo_behaviours(shipped, ["0.2"], kind="sac"), episodes=1, seed=5,
-                            max_episode_steps=10).rollouts
+        r = record_rollouts(config("0.2", episodes=1, seed=5, max_episode_steps=10), shipped.env,
+                            zoo_behaviours(shipped, ["0.2"], kind="sac")).rollouts
         shas.append(arrays_sha(r))
         paths.append(r.policies[0].checkpoint_path)
     assert shas[0] == shas[1]
     assert paths[0] == paths[1] and paths[0].startswith("pplkit-data:oracles/pendulum/")
     monkeypatch.setenv("PPLKIT_DATA", str(tmp_path / "checkout-a" / "datasets"))
-    outside = record_rollouts(zoo.env, zoo_behaviours(zoo, ["0.2"], kind="sac"), episodes=1, seed=5,
-                              max_episode_steps=10).rollouts.policies[0].checkpoint_path
+    outside = record_rollouts(config("0.2", episodes=1, seed=5, max_episode_steps=10), zoo.env,
+                              zoo_behaviours(zoo, ["0.2"], kind="sac")).rollouts.policies[0].checkpoint_path
     assert Path(outside).is_absolute() and Path(outside).is_file()
 
 
 def test_steps_mode_records_whole_episodes(zoo, tmp_path):
-    r = record_rollouts(zoo.env, random_behaviour(make_env(zoo.env).action_space), steps=70, max_episode_steps=30,
-                        num_envs=4, out=tmp_path / "steps.h5").rollouts
+    r = record_rollouts(config(steps=70, max_episode_steps=30, num_envs=4), zoo.env,
+                        random_behaviour(make_env(zoo.env).action_space), out=tmp_path / "steps.h5").rollouts
     np.testing.assert_array_equal(r.episode_length, [30, 30, 30])  # the first 3 episodes reach 70 steps
     assert read_rollouts(tmp_path / "steps.h5").n_steps == 90
+
+
+def test_an_interrupted_recording_resumes_to_the_same_file(zoo, tmp_path):
+    """Interrupted after 5 of 2 × 6 episodes, then resumed: the file equals an uninterrupted run's, bit for bit."""
+    space = make_env(zoo.env).action_space
+    behaviours = [*zoo_behaviours(zoo, ["0.5"], kind="gaussian-noise"), random_behaviour(space)]
+    cfg = config("0.5", "random", kind="gaussian-noise", episodes=6, max_episode_steps=12, num_envs=2, seed=7)
+    clean = record_rollouts(cfg, zoo.env, behaviours, out=tmp_path / "clean.h5")
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_five(p) -> None:
+        if p.episodes_done == 5:
+            raise Stop
+
+    out = tmp_path / "resumed.h5"
+    with pytest.raises(Stop):
+        record_rollouts(cfg, zoo.env, behaviours, out=out, progress=stop_after_five)
+    assert not out.exists() and len(list(journal_dir(out).glob("p*-e*.npz"))) == 5
+    with pytest.raises(PplkitError, match="pass --resume to continue it"):
+        record_rollouts(cfg, zoo.env, behaviours, out=out)
+    with pytest.raises(PplkitError, match=r"different arguments \(seed\)"):
+        record_rollouts(dataclasses.replace(cfg, seed=8), zoo.env, behaviours, out=out, resume=True)
+    resumed = record_rollouts(cfg, zoo.env, behaviours, out=out, resume=True)
+    assert resumed.resumed_episodes == 5 and resumed.recorded_steps == 7 * 12
+    assert resumed.content_sha256 == clean.content_sha256
+    assert arrays_sha(read_rollouts(out)) == arrays_sha(read_rollouts(tmp_path / "clean.h5"))
+    assert not journal_dir(out).exists()
+
+
+def test_the_config_is_checked_once_when_built():
+    """Ranges and cross-field rules refuse a RecordConfig as it is built (the Python API's door too)."""
+    with pytest.raises(PplkitError, match="give exactly one of episodes or steps"):
+        RecordConfig(policies=("random",))
+    with pytest.raises(PplkitError, match="give exactly one of episodes or steps"):
+        RecordConfig(policies=("random",), episodes=2, steps=10)
+    with pytest.raises(PplkitError, match="no policy given"):
+        RecordConfig(policies=(), episodes=2)
+    with pytest.raises(PplkitError, match="episodes must be positive, got 0"):
+        RecordConfig(policies=("random",), episodes=0)
+    with pytest.raises(PplkitError, match="--noise applies to --kind gaussian-noise"):
+        RecordConfig(policies=("0.2",), episodes=1, noise=0.1)
+    with pytest.raises(PplkitError, match="unknown compression 'none'"):
+        RecordConfig(policies=("random",), episodes=1, compression="none")
+    cfg = RecordConfig(policies=("scripted",), episodes=1, noise=0.1)  # the scripted expert takes a noise
+    assert cfg.sigma == 0.1 and RecordConfig(policies=("random",), steps=5).sigma == 0.3
+    with pytest.raises(PplkitError, match="num-envs must be positive, got 0"):
+        dataclasses.replace(cfg, num_envs=0)  # a changed copy is built, so checked, again
+
+
+def test_the_python_api_from_the_package_records_what_the_command_records(tmp_path):
+    """``pplkit.record``'s names: resolve_behaviours + record_rollouts give the command's file, bit for bit."""
+    from pplkit import record
+
+    cfg = record.RecordConfig(policies=("random",), episodes=2, max_episode_steps=8, seed=4, compression="gzip")
+    desc, behaviours, warnings = record.resolve_behaviours(cfg, env="Pendulum-v1")
+    assert warnings == [] and [b.record.id for b in behaviours] == ["random"]
+    api = record.record_rollouts(cfg, desc, behaviours, out=tmp_path / "api.h5")
+    assert isinstance(api, record.RecordResult) and api.rollouts.n_steps == 16
+    assert [(s.id, s.episodes, s.steps) for s in api.stats] == [("random", 2, 16)]
+    np.testing.assert_allclose(api.rollouts.log_prob, -math.log(4.0), rtol=1e-6)  # uniform on [-2, 2]
+    cli = runner.invoke(app, ["record", "--env", "Pendulum-v1", "--policy", "random", "--episodes", "2",
+                              "--max-episode-steps", "8", "--seed", "4", "--compression", "gzip",
+                              "--out", str(tmp_path / "cli.h5")])
+    assert cli.exit_code == 0, cli.output
+    assert arrays_sha(read_rollouts(tmp_path / "cli.h5")) == arrays_sha(read_rollouts(tmp_path / "api.h5"))
 
 
 def _run_record_subprocess(args: list[str]) -> subprocess.Popen:
@@ -177,6 +248,7 @@ def _run_record_subprocess(args: list[str]) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 
+@pytest.mark.slow  # a subprocess recording 300 episodes, killed, then resumed
 def test_resume_after_sigkill_recovers_every_episode(zoo, tmp_path):
     out = tmp_path / "killed.h5"
     args = ["--zoo", str(zoo.folder), "--policies", "0.2,0.5", "--episodes", "150", "--max-episode-steps", "20",
@@ -223,27 +295,27 @@ def test_resume_after_sigkill_recovers_every_episode(zoo, tmp_path):
 
     # and the whole file equals an uninterrupted run
     zoo_ = load_zoo(zoo.folder)
-    clean = record_rollouts(zoo_.env, zoo_behaviours(zoo_, ["0.2", "0.5"]), episodes=150, max_episode_steps=20,
-                            num_envs=3, seed=5, out=tmp_path / "clean.h5").rollouts
+    clean = record_rollouts(config("0.2", "0.5", episodes=150, max_episode_steps=20, num_envs=3, seed=5), zoo_.env,
+                            zoo_behaviours(zoo_, ["0.2", "0.5"]), out=tmp_path / "clean.h5").rollouts
     assert arrays_sha(read_rollouts(tmp_path / "clean.h5")) == arrays_sha(resumed) == arrays_sha(clean)
 
 
 def test_damaged_journal_chunk_is_recorded_again(zoo, tmp_path):
     space = make_env(zoo.env).action_space
-    kw = dict(episodes=4, max_episode_steps=15, num_envs=2, seed=2)
-    ref = record_rollouts(zoo.env, random_behaviour(space), **kw).rollouts
+    kw = config(episodes=4, max_episode_steps=15, num_envs=2, seed=2)
+    ref = record_rollouts(kw, zoo.env, random_behaviour(space)).rollouts
     out = tmp_path / "d.h5"
     parts = journal_dir(out)
     # fake an interrupted run: a manifest, one good chunk, one truncated chunk, one stale temp
     from pplkit.record.journal import Journal
-    from pplkit.record.recorder import _manifest
+    from pplkit.record.recorder import recording_manifest
 
     desc = ref.env
-    with Journal.open(out, _manifest(desc, [random_behaviour(space)], 4, None, 2, 2), resume=True) as j:
+    with Journal.open(out, recording_manifest(desc, [random_behaviour(space)], 4, None, 2, 2), resume=True) as j:
         j.append(0, 0, _episode_arrays(ref, 0))
         (parts / "p000-e0000001.npz").write_bytes(b"PK\x03\x04 truncated")
         (parts / ".p000-e0000002.npz.tmp-999999").write_bytes(b"half")
-    result = record_rollouts(zoo.env, random_behaviour(space), **kw, out=out, resume=True)
+    result = record_rollouts(kw, zoo.env, random_behaviour(space), out=out, resume=True)
     assert result.resumed_episodes == 1
     assert arrays_sha(read_rollouts(out)) == arrays_sha(ref)
 
@@ -252,14 +324,14 @@ def test_chunks_without_a_manifest_are_never_resumed(zoo, tmp_path):
     # A kill while a finished journal is being removed can leave chunks with no manifest;
     # they may belong to a recording with other arguments, so --resume must not use them.
     space = make_env(zoo.env).action_space
-    kw = dict(episodes=4, max_episode_steps=15, num_envs=2, seed=2)
-    ref = record_rollouts(zoo.env, random_behaviour(space), **kw).rollouts
-    other = record_rollouts(zoo.env, random_behaviour(space), **{**kw, "seed": 9}).rollouts
+    kw = dict(episodes=4, max_episode_steps=15, num_envs=2)
+    ref = record_rollouts(config(seed=2, **kw), zoo.env, random_behaviour(space)).rollouts
+    other = record_rollouts(config(seed=9, **kw), zoo.env, random_behaviour(space)).rollouts
     out = tmp_path / "m.h5"
     parts = journal_dir(out)
     parts.mkdir()
     np.savez(parts / "p000-e0000000.npz", **_episode_arrays(other, 0))  # seed 9's episode, no manifest
-    result = record_rollouts(zoo.env, random_behaviour(space), **kw, out=out, resume=True)
+    result = record_rollouts(config(seed=2, **kw), zoo.env, random_behaviour(space), out=out, resume=True)
     assert result.resumed_episodes == 0
     assert arrays_sha(read_rollouts(out)) == arrays_sha(ref)
     assert not parts.exists()
@@ -278,6 +350,7 @@ def _episode_arrays(r, i: int) -> dict[str, np.ndarray]:
     }
 
 
+@pytest.mark.slow  # Meta-World
 @pytest.mark.filterwarnings("ignore:Constant\\(s\\) may be too high")
 def test_metaworld_goals_success_and_sac_log_probs(tmp_path):
     import metaworld.policies
@@ -291,7 +364,8 @@ def test_metaworld_goals_success_and_sac_log_probs(tmp_path):
     model = SAC("MlpPolicy", replay_env, policy_kwargs=dict(net_arch=[16, 16]), buffer_size=10, seed=0, device="cpu")
     sac = behaviour_from_model(model, "sac", policy_id="tiny-sac")
     out = tmp_path / "mw.h5"
-    result = record_rollouts(desc, [expert, sac], episodes=2, max_episode_steps=70, num_envs=2, seed=4, out=out)
+    result = record_rollouts(config("scripted-expert", "tiny-sac", episodes=2, max_episode_steps=70, num_envs=2, seed=4),
+                             desc, [expert, sac], out=out)
     r = read_rollouts(out)
     assert r.has_success and r.policy_ids() == ["scripted-expert", "tiny-sac"]
     assert r.goal.shape == (4, 3) and len({tuple(g) for g in r.goal}) == 4  # a new goal every episode
@@ -386,11 +460,11 @@ def test_random_without_a_zoo_and_help_example(tmp_path):
 def test_python_api_callable_and_mismatched_model(zoo):
     env = make_env(zoo.env)
     const = callable_behaviour(lambda obs: np.full((len(obs), 1), 0.5, np.float32), env.action_space, "half")
-    r = record_rollouts("Pendulum-v1", const, episodes=2, max_episode_steps=5, num_envs=1).rollouts
+    r = record_rollouts(config("half", episodes=2, max_episode_steps=5, num_envs=1), "Pendulum-v1", const).rollouts
     np.testing.assert_array_equal(r.actions, 0.5)
     assert r.policies[0].kind == "deterministic" and np.isnan(r.log_prob).all()
     with pytest.raises(PplkitError, match="acts in"):
-        record_rollouts("MountainCarContinuous-v0", const, episodes=1)
+        record_rollouts(config("half", episodes=1), "MountainCarContinuous-v0", const)
 
 
 def test_a_second_recorder_of_the_same_output_is_refused(zoo, tmp_path):
@@ -399,4 +473,4 @@ def test_a_second_recorder_of_the_same_output_is_refused(zoo, tmp_path):
     out = tmp_path / "busy.h5"
     with Journal.open(out, {"format": 1, "args": {}}, resume=False):
         with pytest.raises(PplkitError, match="another pplkit process is recording"):
-            record_rollouts(zoo.env, random_behaviour(make_env(zoo.env).action_space), episodes=1, out=out)
+            record_rollouts(config(episodes=1), zoo.env, random_behaviour(make_env(zoo.env).action_space), out=out)

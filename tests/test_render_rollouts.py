@@ -320,7 +320,7 @@ def test_a_build_renders_the_labelled_segments_after_labelling(render_backend, t
 
 def test_rendering_while_recording_is_refused_on_an_executor(tmp_path):
     from pplkit.executor import LocalExecutor
-    from pplkit.record.recorder import random_behaviour, record_rollouts
+    from pplkit.record import RecordConfig, random_behaviour, record_rollouts
 
     class Frames:  # a frame source that must never be asked for a frame
         size, attrs = 8, {}
@@ -335,8 +335,8 @@ def test_rendering_while_recording_is_refused_on_an_executor(tmp_path):
 
     space = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
     with pytest.raises(PplkitError, match="rendering while recording runs in this process"):
-        record_rollouts("Pendulum-v1", random_behaviour(space), episodes=1, out=tmp_path / "r.h5", frames=Frames(),
-                        executor=LocalExecutor())
+        record_rollouts(RecordConfig(policies=("random",), episodes=1), "Pendulum-v1", random_behaviour(space),
+                        out=tmp_path / "r.h5", frames=Frames(), executor=LocalExecutor())
     assert list(tmp_path.iterdir()) == []
 
 

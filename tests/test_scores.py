@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from pplkit.actions import ActionScaler
 from pplkit.distributions import gaussian_kl
 from pplkit.distributions import squashed_log_prob as sb3_squashed_log_prob
 from pplkit.errors import PplkitError
@@ -16,7 +17,6 @@ from pplkit.label.discounting import EpisodeLayout, WindowWeights, future_kl, wi
 from pplkit.label.scores import compute_scores, parse_score_models
 from pplkit.label.segments import Segments, make_pairs, sample_segments
 from pplkit.label.step_noise import STREAM_VALUE_ACTIONS, StepNoise
-from pplkit.record.policies import ActionScaler
 from tests.fixtures_rollouts import default_policies, synthetic_rollouts, tiny_sac
 
 torch.set_num_threads(1)

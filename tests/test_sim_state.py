@@ -67,13 +67,14 @@ def test_classic_control_envs_have_no_simulator_state():
 
 @pytest.mark.parametrize("env_id", ["button-press-v3", "HalfCheetah-v5"])
 def test_recorded_files_restore_any_step(env_id, tmp_path):
-    from pplkit.record.recorder import random_behaviour, record_rollouts, scripted_behaviour
+    from pplkit.record import RecordConfig, random_behaviour, record_rollouts, scripted_behaviour
     from pplkit.storage.rollouts import read_rollouts
 
     desc = describe_env(env_id, max_episode_steps=60)
     probe = make_env(desc)
     behaviour = scripted_behaviour(desc, sigma=0.3) if env_id.endswith("-v3") else random_behaviour(probe.action_space)
-    record_rollouts(desc, behaviour, episodes=3, seed=4, num_envs=2, out=tmp_path / "r.h5")
+    config = RecordConfig(policies=(behaviour.record.id,), episodes=3, seed=4, num_envs=2)
+    record_rollouts(config, desc, behaviour, out=tmp_path / "r.h5")
     r = read_rollouts(tmp_path / "r.h5")
     assert r.sim_state is not None and r.sim_state.dtype == np.float64
     spec = SimStateSpec.from_attrs(r.sim_state_spec)
@@ -92,15 +93,16 @@ def test_recorded_files_restore_any_step(env_id, tmp_path):
 
 
 def test_sim_state_is_optional_and_absent_without_mujoco(tmp_path):
-    from pplkit.record.recorder import random_behaviour, record_rollouts
+    from pplkit.record import RecordConfig, random_behaviour, record_rollouts
     from pplkit.storage.rollouts import read_rollouts
 
     pendulum = describe_env("Pendulum-v1", max_episode_steps=20)
-    record_rollouts(pendulum, random_behaviour(make_env(pendulum).action_space), episodes=2, out=tmp_path / "p.h5")
+    config = RecordConfig(policies=("random",), episodes=2)
+    record_rollouts(config, pendulum, random_behaviour(make_env(pendulum).action_space), out=tmp_path / "p.h5")
     assert read_rollouts(tmp_path / "p.h5").sim_state is None
     cheetah = describe_env("HalfCheetah-v5", max_episode_steps=20)
-    record_rollouts(cheetah, random_behaviour(make_env(cheetah).action_space), episodes=2, out=tmp_path / "c.h5",
-                    sim_state=False)
+    record_rollouts(RecordConfig(policies=("random",), episodes=2, sim_state=False), cheetah,
+                    random_behaviour(make_env(cheetah).action_space), out=tmp_path / "c.h5")
     r = read_rollouts(tmp_path / "c.h5")
     assert r.sim_state is None and "sim_state" not in r.attrs
 
@@ -109,11 +111,12 @@ def test_exports_carry_the_states_and_the_loader_leaves_them_on_disk(tmp_path):
     from pplkit.export import export_hdf5
     from pplkit.label.labeller import LabelConfig, label_rollouts
     from pplkit.loader import load
-    from pplkit.record.recorder import random_behaviour, record_rollouts
+    from pplkit.record import RecordConfig, random_behaviour, record_rollouts
     from pplkit.storage.rollouts import read_rollouts
 
     desc = describe_env("HalfCheetah-v5", max_episode_steps=80)
-    record_rollouts(desc, random_behaviour(make_env(desc).action_space), episodes=3, out=tmp_path / "r.h5")
+    record_rollouts(RecordConfig(policies=("random",), episodes=3), desc, random_behaviour(make_env(desc).action_space),
+                    out=tmp_path / "r.h5")
     label_rollouts(tmp_path / "r.h5", None, tmp_path / "l.h5", LabelConfig(scores=("reward",), segments=20, segment_length=16))
     export_hdf5(tmp_path / "l.h5", tmp_path / "d.h5")
     r, exported = read_rollouts(tmp_path / "r.h5"), read_rollouts(tmp_path / "d.h5")

@@ -287,11 +287,11 @@ def test_labelling_a_4x_larger_file_does_not_take_4x_the_memory(tmp_path):
 
 def _record(n: int, out: Path | None, steps: int = 100):
     from pplkit.envs import make_env
-    from pplkit.record.recorder import random_behaviour, record_rollouts
+    from pplkit.record import RecordConfig, random_behaviour, record_rollouts
 
     space = make_env("Pendulum-v1").action_space
-    return record_rollouts("Pendulum-v1", random_behaviour(space), episodes=n, max_episode_steps=steps, num_envs=4, seed=3,
-                           out=out)
+    config = RecordConfig(policies=("random",), episodes=n, max_episode_steps=steps, num_envs=4, seed=3)
+    return record_rollouts(config, "Pendulum-v1", random_behaviour(space), out=out)
 
 
 def test_recording_to_a_file_streams_the_journal_and_equals_recording_in_memory(tmp_path, monkeypatch):

@@ -306,13 +306,9 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
         for warning in warnings:
             say(f"warning: {warning}")
         say(f"record: {', '.join(b.record.id for b in behaviours)} → {rollouts_path}{' (resuming)' if resume else ''}")
-        record_rollouts(
-            desc.with_seed(rec.seed), behaviours, episodes=rec.episodes, steps=rec.steps,
-            seed=rec.seed, max_episode_steps=rec.max_episode_steps, num_envs=rec.num_envs,
-            out=rollouts_path, resume=resume, compression=rec.compression, sim_state=rec.sim_state,
-            progress=progress("record") if progress else None,
-            command=f"pplkit build {recipe.path} (record)", executor=executor,
-        )
+        record_rollouts(rec, desc, behaviours, out=rollouts_path, resume=resume,
+                        progress=progress("record") if progress else None,
+                        command=f"pplkit build {recipe.path} (record)", executor=executor)
 
     rollouts_sum = stages.run("record", _key("record", {**rec.to_dict(), "env": recipe.env}, {"zoo.json": zoo_sum}),
                               lambda: {"rollouts.h5": content_checksum(rollouts_path) or ""}, record)["rollouts.h5"]

@@ -298,7 +298,7 @@ def check_recipe(recipe: Recipe) -> None:
     policies = recipe.record.get("policies")
     if not isinstance(policies, list) or not policies:
         raise PplkitError(f"[record] policies of {where} must be a list of zoo ids or aliases", 'e.g. policies = ["0.2", "0.5"]')
-    recipe.record_config().check()
+    recipe.record_config()  # checked when built
     if recipe.zoo_path is None:
         from pplkit.oracle.train import validate_config
 
@@ -344,7 +344,7 @@ def _default_horizon(env: str) -> int | None:
     from pplkit.envs import is_metaworld_task
 
     if is_metaworld_task(env):
-        from pplkit.record.recorder import METAWORLD_MAX_STEPS
+        from pplkit.record.checks import METAWORLD_MAX_STEPS
 
         return METAWORLD_MAX_STEPS
     import gymnasium as gym

@@ -33,8 +33,8 @@ from typing import Any
 import numpy as np
 
 from pplkit.envs import EnvDescription, make_env
+from pplkit.episodes import run_episodes
 from pplkit.errors import PplkitError
-from pplkit.rollout import run_episodes
 from pplkit.sizes import check_memory
 from pplkit.storage.rollouts import Rollouts
 
@@ -43,7 +43,7 @@ DEFAULT_EPISODES = 10
 ORACLE_ACTION = "deterministic tanh mu(s)"
 # Guard against envs without a time limit: no reference episode runs longer than this.
 MAX_EPISODE_STEPS = 10_000
-REFERENCE_BYTES_PER_EPISODE = 17  # float64 return + int64 length + bool success (pplkit.rollout.run_episodes)
+REFERENCE_BYTES_PER_EPISODE = 17  # float64 return + int64 length + bool success (pplkit.episodes.run_episodes)
 
 
 def oracle_identity(provenance: dict[str, Any]) -> dict[str, str]:

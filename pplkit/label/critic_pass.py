@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pplkit.actions import ActionScaler
 from pplkit.executor import Executor, Unit, unit_count
 from pplkit.label.critic import (
     CriticConfig,
@@ -25,7 +26,6 @@ from pplkit.label.critic import (
     kl_batch_states,
     value_batch_states,
 )
-from pplkit.record.policies import ActionScaler
 from pplkit.threads import compute_threads
 
 

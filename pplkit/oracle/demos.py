@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 
 from pplkit.envs import EnvDescription, make_env
+from pplkit.episodes import run_episodes
 from pplkit.errors import PplkitError
-from pplkit.rollout import run_episodes
 
 DEMO_SEED_OFFSET = 30_000  # demo episodes: env seeded seed + 30_000, noise rng likewise
 DEFAULT_DEMO_NOISE = (0.0, 0.3)

@@ -26,8 +26,8 @@ import torch
 
 from pplkit.distributions import squashed_sample
 from pplkit.envs import EnvDescription, has_success_signal, make_env
+from pplkit.episodes import run_episodes
 from pplkit.options import check_options, option
-from pplkit.rollout import run_episodes
 from pplkit.sizes import check_memory
 
 MAX_POOL_ENVS = 10  # Meta-World envs cost ~0.6 s each to build; 10 in lockstep amortise the forward
@@ -186,7 +186,7 @@ def _act(policy: Any, obs: np.ndarray, deterministic: bool, gen: torch.Generator
     return policy.unscale_action(squashed.numpy().astype(np.float64))
 
 
-# returns (float64), lengths (int64) and successes (bool) of each episode (pplkit.rollout.run_episodes)
+# returns (float64), lengths (int64) and successes (bool) of each episode (pplkit.episodes.run_episodes)
 EVAL_BYTES_PER_EPISODE = 17
 
 

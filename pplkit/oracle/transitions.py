@@ -5,7 +5,7 @@ trained and read in:
 
 * ``actions`` in the policy's [−1, 1] units: recorded env-unit actions go through SB3's
   ``scale_action`` map, 2 (a − low) / (high − low) − 1 in float32, the identity on a
-  [−1, 1] box — exactly what the labeller does (``pplkit.record.policies.ActionScaler.scale``),
+  [−1, 1] box — exactly what the labeller does (``pplkit.actions.ActionScaler.scale``),
   so the refit critic is fitted on the (s, a) pairs it will be asked about;
 * ``dones`` = 1 only where the episode *terminated*. A time-limit truncation is not
   terminal (the task goes on), so the critic bootstraps through it, as SB3 does with
@@ -31,8 +31,8 @@ import torch
 
 from pplkit.distributions import squashed_sample
 from pplkit.envs import EnvDescription, make_env
+from pplkit.episodes import run_episodes
 from pplkit.errors import PplkitError
-from pplkit.rollout import run_episodes
 
 MAX_EPISODE_STEPS = 10_000  # guard for envs without a time limit: no collected episode runs longer
 

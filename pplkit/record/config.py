@@ -1,9 +1,12 @@
-"""The options of a recording (``pplkit record``, a recipe's ``[record]``), declared once.
+"""The options of a recording (``pplkit record``, a recipe's ``[record]``), declared and checked once.
 
 :class:`RecordConfig` carries its option schema (:mod:`pplkit.options`): the command's
-options are generated from it and a recipe's section is checked by it. :func:`resolve_behaviours`
-turns its policy keys into behaviours, from a zoo or, without one, for an environment
-(``random`` and ``scripted`` need no zoo), for the command and the build alike.
+options are generated from it and a recipe's section is checked by it. It is a
+:class:`~pplkit.options.CheckedConfig`: built means valid (ranges, then the cross-field rules
+of :meth:`RecordConfig.check_rules`), so :func:`pplkit.record.recorder.record_rollouts`, which
+takes it whole, checks none of it again. :func:`resolve_behaviours` turns its policy keys
+into behaviours, from a zoo or, without one, for an environment (``random`` and
+``scripted`` need no zoo): the one place that rule lives, for the command and the build alike.
 """
 
 from __future__ import annotations
@@ -14,17 +17,15 @@ from typing import Any
 
 from pplkit.envs import EnvDescription, describe_env, make_env
 from pplkit.errors import PplkitError
-from pplkit.options import check_options, option
+from pplkit.options import CheckedConfig, option
 from pplkit.storage.h5 import COMPRESSIONS, compression_or_none
 from pplkit.storage.rollouts import POLICY_KINDS
 
 DEFAULT_NOISE = 0.3  # σ of CPL's rollout noise (gaussian-noise) and of the scripted expert's
-# The keys that name a behaviour without a zoo checkpoint.
-ZOOLESS_KEYS = ("random", "scripted")
 
 
 @dataclasses.dataclass(frozen=True)
-class RecordConfig:
+class RecordConfig(CheckedConfig):
     """Every option of ``pplkit record`` (docs/RECORDING.md) but its inputs (zoo, environment) and output.
 
     Attributes:
@@ -40,6 +41,9 @@ class RecordConfig:
         num_envs: envs stepped together, one batched policy forward per step.
         compression: HDF5 compression of the file (``None``, ``gzip``, ``lzf``).
         sim_state: store each step's simulator state (MuJoCo envs).
+
+    Raises :class:`PplkitError` when built with an option out of range or options that do
+    not go together (:meth:`check_rules`).
     """
 
     policies: tuple[str, ...] = option(
@@ -69,9 +73,9 @@ class RecordConfig:
         """σ of the noisy kinds: ``noise`` or CPL's 0.3."""
         return DEFAULT_NOISE if self.noise is None else float(self.noise)
 
-    def check(self) -> None:
-        """Raise :class:`PplkitError` for options out of range or that do not go together."""
-        check_options(self)
+    def check_rules(self) -> None:
+        """Refuse options that do not go together: no policy, both or neither of episodes and steps,
+        a noise no behaviour uses; and a compression only the command-line parser would map."""
         if not self.policies:
             raise PplkitError("no policy given", "pass zoo ids or aliases, e.g. --policy 0.2,0.5 or --policy random")
         if (self.episodes is None) == (self.steps is None):
@@ -79,7 +83,7 @@ class RecordConfig:
         if self.noise is not None and self.kind not in ("gaussian-noise", "scripted") and "scripted" not in self.policies:
             raise PplkitError(f"--noise applies to --kind gaussian-noise and the scripted expert, not {self.kind}",
                               "drop --noise or pass --kind gaussian-noise")
-        if self.compression not in COMPRESSIONS:
+        if self.compression not in COMPRESSIONS:  # the Python API may pass "none", which only the parser maps
             raise PplkitError(f"unknown compression {self.compression!r}", "use gzip, lzf or none")
 
     def to_dict(self) -> dict[str, Any]:
@@ -98,7 +102,7 @@ def resolve_behaviours(config: RecordConfig, zoo: Path | str | Any | None = None
     can be recorded, on ``env``. Warnings name zoo policies whose success missed its target.
     """
     from pplkit.oracle.zoo import Zoo, load_zoo, off_target
-    from pplkit.record.recorder import random_behaviour, scripted_behaviour, zoo_behaviours
+    from pplkit.record.behaviours import ZOOLESS_KEYS, random_behaviour, scripted_behaviour, zoo_behaviours
 
     keys = list(config.policies)
     if zoo is None:
@@ -122,4 +126,4 @@ def resolve_behaviours(config: RecordConfig, zoo: Path | str | Any | None = None
     return zoo.env, zoo_behaviours(zoo, keys, kind=config.kind, sigma=config.sigma), off_target(zoo, keys)
 
 
-__all__ = ["DEFAULT_NOISE", "RecordConfig", "ZOOLESS_KEYS", "resolve_behaviours"]
+__all__ = ["DEFAULT_NOISE", "RecordConfig", "resolve_behaviours"]

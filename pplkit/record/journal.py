@@ -156,9 +156,13 @@ class Journal:
                 done[(int(m.group(1)), int(m.group(2)))] = entry
         return done
 
+    def chunk_path(self, policy: int, episode: int) -> Path:
+        """The chunk file of episode ``episode`` of policy row ``policy`` (whether or not it exists)."""
+        return self.folder / _chunk_name(policy, episode)
+
     def append(self, policy: int, episode: int, arrays: dict[str, np.ndarray], *, compressed: bool = False) -> Path:
         """Write one completed episode's arrays atomically (temp name, then rename); ``compressed``: deflated (level 1)."""
-        final = self.folder / _chunk_name(policy, episode)
+        final = self.chunk_path(policy, episode)
         try:
             # No fsync: a chunk a power loss empties is dropped on load and re-recorded.
             with replace_via_temp(final, durable=False) as tmp, open(tmp, "wb") as handle:

@@ -13,7 +13,8 @@ Units. ``actions`` are what is sent to ``env.step`` (env units, inside the actio
 ``log_prob`` is the log-density (nats) of that action *as sent*, so for a Box other than
 [-1, 1] it includes the Jacobian of the affine map from the policy's [-1, 1] square:
 ``log p_env(a) = log p_unit(a_unit) - sum log((high - low) / 2)``. For Meta-World (Box
-[-1, 1]) that term is 0 and the value equals SB3's own ``log_prob``. ``dist_mean`` and
+[-1, 1]) that term is 0 and the value equals SB3's own ``log_prob`` of the stored action (not
+always of ``scale_action(action)``, which rounds actions next to ±1: docs/RECORDING.md). ``dist_mean`` and
 ``dist_log_std`` are the parameters of the Gaussian in the policy's [-1, 1] units: pre-tanh
 for ``sac``, the centre tanh μ(s) and log σ_n for ``gaussian-noise``.
 
@@ -42,6 +43,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from pplkit.actions import ActionScaler, box_space
 from pplkit.distributions import censored_gaussian_log_prob, censored_sample, squashed_log_prob, squashed_sample
 from pplkit.errors import PplkitError
 from pplkit.record.numpy_actor import NumpyActor
@@ -64,43 +66,6 @@ class PolicyOutput(NamedTuple):
     dist_log_std: np.ndarray
 
 
-def _box(space: gym.Space) -> gym.spaces.Box:
-    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-        raise PplkitError(f"action space {space} is not a flat Box", "pplkit records continuous Box action spaces")
-    return space
-
-
-class ActionScaler:
-    """The affine map between the policy's [-1, 1] square and the env's action Box (SB3's formulas).
-
-    For a Box that is already [-1, 1] both directions are the identity (no rounding at all).
-    """
-
-    def __init__(self, space: gym.spaces.Box) -> None:
-        space = _box(space)
-        self.low = np.asarray(space.low, dtype=np.float32)
-        self.high = np.asarray(space.high, dtype=np.float32)
-        self.unit = bool(np.all(self.low == -1.0) and np.all(self.high == 1.0))
-        self.bounded = bool(np.all(np.isfinite(self.low)) and np.all(np.isfinite(self.high)))
-        # log |d a_env / d a_unit| summed over dimensions, subtracted from unit-space densities
-        half = (self.high.astype(np.float64) - self.low.astype(np.float64)) / 2.0
-        self.log_jacobian = float(np.sum(np.log(half))) if self.bounded and not self.unit else 0.0
-
-    def unscale(self, unit: np.ndarray) -> np.ndarray:
-        """[-1, 1] → env units, float32 (SB3 ``unscale_action``)."""
-        unit = np.asarray(unit, dtype=np.float32)
-        if self.unit:
-            return unit
-        return (self.low + 0.5 * (unit + 1.0) * (self.high - self.low)).astype(np.float32)
-
-    def scale(self, action: np.ndarray) -> np.ndarray:
-        """env units → [-1, 1], float32 (SB3 ``scale_action``)."""
-        action = np.asarray(action, dtype=np.float32)
-        if self.unit:
-            return action
-        return (2.0 * ((action - self.low) / (self.high - self.low)) - 1.0).astype(np.float32)
-
-
 class BehaviourPolicy(abc.ABC):
     """A behaviour-policy kind: batch of observations in, :class:`PolicyOutput` out.
 
@@ -116,7 +81,7 @@ class BehaviourPolicy(abc.ABC):
     noise_kind: str | None = None
 
     def __init__(self, action_space: gym.Space) -> None:
-        self.action_space = _box(action_space)
+        self.action_space = box_space(action_space)
         self.scaler = ActionScaler(self.action_space)
         self.act_dim = int(self.action_space.shape[0])
 

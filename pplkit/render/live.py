@@ -21,7 +21,7 @@ from pplkit.render.frames import FrameRenderer, RenderSettings, model_camera
 
 
 class LiveFrames:
-    """Renders an env's current state at ``settings`` (a :class:`pplkit.record.recorder.FrameSource`).
+    """Renders an env's current state at ``settings`` (a :class:`pplkit.record.slot.FrameSource`).
 
     Attributes:
         settings: the settings, ``backend`` set (chosen here when it is ``""``).

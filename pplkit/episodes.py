@@ -6,7 +6,7 @@ between its callers is passed in: how an env is reset for an episode (a seed, a 
 snapshot), how actions are chosen (a SAC checkpoint, uniform noise, Meta-World's scripted
 expert) and what is kept of each step (``on_step``).
 
-``pplkit record`` has a loop of its own (:mod:`pplkit.record.recorder`): it captures the
+``pplkit record`` has a loop of its own (:mod:`pplkit.record.loop`): it captures the
 simulator state and frame *before* each step, draws policy noise from per-episode streams in
 fixed blocks and journals whole batches, none of which this loop needs to know about.
 """

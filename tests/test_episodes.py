@@ -5,7 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from pplkit.rollout import run_episodes
+from pplkit.episodes import run_episodes
 
 
 class Counter(gym.Env):
