@@ -46,7 +46,6 @@ from pplkit.storage.checksums import file_sha256
 from pplkit.storage.h5 import open_h5, read_attr
 from pplkit.storage.paths import confined, refuse_overlap
 
-STAGES = ("oracle", "record", "refit", "label", "images", "export")
 BUILD_FILE = "build.json"
 REFIT_DIR = "refit-zoo"  # OUT/refit-zoo: the zoo whose oracle's critics a recipe's [refit] fitted to the rollouts
 
@@ -243,55 +242,85 @@ class _StageRunner:
         return current
 
 
-def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, notify: Notify | None,
-                  progress: Any, executor: Executor | None, allow_training: bool) -> BuildResult:
-    """:func:`build` with ``out`` created and locked."""
-    say = notify or (lambda line: None)
-    stages = _StageRunner(BuildState(out), only, force)
-    files: dict[str, Path] = {}
+@dataclasses.dataclass
+class _Build:
+    """One build in progress: its recipe and folder, how it runs, and what the stages made so far.
 
-    def result() -> BuildResult:
-        return BuildResult(out=out, stages=stages.reports, files=files)
+    Each stage reads what the stages before it left here (``files``, ``sums``, the zoos) and
+    adds its own; ``sums`` maps an output's name to its checksum, the input of the next keys.
+    """
 
-    # ---- oracle
-    zoo_dir = _resolve_zoo(recipe, out)
+    recipe: Recipe
+    out: Path
+    runner: _StageRunner
+    say: Notify
+    progress: Any
+    executor: Executor | None
+    allow_training: bool
+    files: dict[str, Path] = dataclasses.field(default_factory=dict)
+    sums: dict[str, str] = dataclasses.field(default_factory=dict)
+    zoo: Zoo | None = None
+    label_zoo_dir: Path | None = None  # the zoo labels and exports use: the recipe's, or its refit
+    oracle_key: str = "oracle"
+    sigma: float = 0.0  # the recording's scripted-expert σ (policy ids of [label] policies)
+
+    def bar(self, stage: str) -> Any:
+        """The stage's progress callback (``None`` without progress)."""
+        return self.progress(stage) if self.progress else None
+
+    def command(self, stage: str) -> str:
+        return f"pplkit build {self.recipe.path} ({stage})"
+
+    @property
+    def loaded_zoo(self) -> Zoo:
+        assert self.zoo is not None  # set by the oracle stage, which always runs first
+        return self.zoo
+
+
+def _oracle_stage(b: _Build) -> None:
+    """The zoo: the recipe's own (``[oracle] zoo``), or trained into ``OUT/zoo`` (with ``allow_training``)."""
+    recipe = b.recipe
+    zoo_dir = _resolve_zoo(recipe, b.out)
     if recipe.zoo_path is not None:
         if not (zoo_dir / ZOO_FILE).is_file():
             raise PplkitError(f"the recipe's zoo {zoo_dir} has no {ZOO_FILE}", "train it first, or fix [oracle] zoo")
         zoo_sum = zoo_checksum(zoo_dir) or ""
-        stages.reports.append(StageReport("oracle", "given", {"zoo": str(zoo_dir)}, 0.0, zoo_sum))
+        b.runner.reports.append(StageReport("oracle", "given", {"zoo": str(zoo_dir)}, 0.0, zoo_sum))
     else:
         train = recipe.train_config()
 
         def train_zoo(resumable: bool) -> None:
             from pplkit.oracle.train import describe_training, is_run_folder, train_oracle
 
-            if not allow_training:
+            if not b.allow_training:
                 raise PplkitError(f"recipe {recipe.name!r} has no trained oracle: building it would first "
                                   f"{describe_training(train)}",
                                   "pass --train to start that training, or set [oracle] zoo to a trained zoo "
                                   "(datasets/oracles/ ships one per Meta-World task of the paper)")
-            resume = resumable and is_run_folder(zoo_dir) and executor is None
-            say(f"oracle: {'resuming' if resume else 'training'} {train.env}: {describe_training(train)} → {zoo_dir}")
-            if executor is None:
-                reporter = progress("oracle") if progress else None
-                train_oracle(None if resume else train, zoo_dir, resume=resume, force=not resume, reporter=reporter)
+            resume = resumable and is_run_folder(zoo_dir) and b.executor is None
+            b.say(f"oracle: {'resuming' if resume else 'training'} {train.env}: {describe_training(train)} → {zoo_dir}")
+            if b.executor is None:
+                train_oracle(None if resume else train, zoo_dir, resume=resume, force=not resume, reporter=b.bar("oracle"))
             else:
                 unit = Unit(f"{recipe.name}: oracle training {train.env} seed {train.seed}", train_unit, (train,),
                             cpus=train.threads)
-                install_run(executor.run([unit])[0], zoo_dir)
+                install_run(b.executor.run([unit])[0], zoo_dir)
 
-        zoo_sum = stages.run("oracle", _key("oracle", train.to_dict(), {}),
-                             lambda: {"zoo.json": zoo_checksum(zoo_dir) or ""}, train_zoo)["zoo.json"]
-    files["zoo"] = zoo_dir
-    if only == "oracle":
-        return result()
-    zoo_sum = _required(zoo_sum, "policy zoo", zoo_dir, "oracle")
-    zoo = load_zoo(zoo_dir)
+        zoo_sum = b.runner.run("oracle", _key("oracle", train.to_dict(), {}),
+                               lambda: {"zoo.json": zoo_checksum(zoo_dir) or ""}, train_zoo)["zoo.json"]
+    b.files["zoo"] = zoo_dir
+    if b.runner.only == "oracle":
+        return
+    b.sums["zoo.json"] = _required(zoo_sum, "policy zoo", zoo_dir, "oracle")
+    b.zoo = load_zoo(zoo_dir)
+    b.label_zoo_dir = zoo_dir
 
-    # ---- record
-    rollouts_path = out / "rollouts.h5"
-    rec = recipe.record_config()
+
+def _record_stage(b: _Build) -> None:
+    """``OUT/rollouts.h5``: the recipe's ``[record]`` of the zoo's policies (resumes a killed recording)."""
+    rollouts_path = b.out / "rollouts.h5"
+    rec = b.recipe.record_config()
+    b.sigma = rec.sigma
 
     def record(resumable: bool) -> None:
         from pplkit.record.config import resolve_behaviours
@@ -302,142 +331,173 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
         resume = resumable and journal.exists()
         if journal.exists() and not resume:
             shutil.rmtree(journal)  # a journal of other options (or --force): start over
-        desc, behaviours, warnings = resolve_behaviours(rec, zoo)
+        desc, behaviours, warnings = resolve_behaviours(rec, b.loaded_zoo)
         for warning in warnings:
-            say(f"warning: {warning}")
-        say(f"record: {', '.join(b.record.id for b in behaviours)} → {rollouts_path}{' (resuming)' if resume else ''}")
-        record_rollouts(rec, desc, behaviours, out=rollouts_path, resume=resume,
-                        progress=progress("record") if progress else None,
-                        command=f"pplkit build {recipe.path} (record)", executor=executor)
+            b.say(f"warning: {warning}")
+        b.say(f"record: {', '.join(x.record.id for x in behaviours)} → {rollouts_path}{' (resuming)' if resume else ''}")
+        record_rollouts(rec, desc, behaviours, out=rollouts_path, resume=resume, progress=b.bar("record"),
+                        command=b.command("record"), executor=b.executor)
 
-    rollouts_sum = stages.run("record", _key("record", {**rec.to_dict(), "env": recipe.env}, {"zoo.json": zoo_sum}),
-                              lambda: {"rollouts.h5": content_checksum(rollouts_path) or ""}, record)["rollouts.h5"]
-    files["rollouts"] = rollouts_path
-    rollouts_sum = _required(rollouts_sum, "rollouts file", rollouts_path, "record")
-    if only == "record":
-        return result()
+    key = _key("record", {**rec.to_dict(), "env": b.recipe.env}, {"zoo.json": b.sums["zoo.json"]})
+    made = b.runner.run("record", key, lambda: {"rollouts.h5": content_checksum(rollouts_path) or ""}, record)
+    b.files["rollouts"] = rollouts_path
+    b.sums["rollouts.h5"] = _required(made["rollouts.h5"], "rollouts file", rollouts_path, "record")
 
-    # ---- refit (optional): the oracle's critics fitted to the rollouts (CPL); labels and exports use that zoo
-    label_zoo_dir, label_zoo_sum = zoo_dir, zoo_sum
-    if recipe.refit:
-        refit_dir = out / REFIT_DIR
-        refit_config = recipe.refit_config()
 
-        def refit(resumable: bool) -> None:
-            from pplkit.oracle.refit import refit_zoo
+def _refit_stage(b: _Build) -> None:
+    """``OUT/refit-zoo`` (a recipe's ``[refit]``): the oracle's critics fitted to the rollouts, CPL's way;
+    the labels and exports then use that zoo."""
+    refit_dir = b.out / REFIT_DIR
+    refit_config = b.recipe.refit_config()
+    zoo_dir, rollouts_path = b.files["zoo"], b.files["rollouts"]
 
-            say(f"refit: {zoo.oracle.id}'s critics, {refit_config.steps:,} steps on {rollouts_path.name} "
-                f"(online share {refit_config.online_share:g}) → {refit_dir}")
-            refit_zoo(zoo_dir, [rollouts_path], refit_dir, refit_config, replace=True,
-                      progress=progress("refit") if progress else None, command=f"pplkit build {recipe.path} (refit)")
+    def refit(resumable: bool) -> None:
+        from pplkit.oracle.refit import refit_zoo
 
-        refit_sum = stages.run("refit", _key("refit", refit_config.to_dict(), {"zoo.json": zoo_sum, "rollouts.h5": rollouts_sum}),
-                               lambda: {"zoo.json": zoo_checksum(refit_dir) or ""}, refit)["zoo.json"]
-        files["refit-zoo"] = refit_dir
-        label_zoo_dir, label_zoo_sum = refit_dir, _required(refit_sum, "refit zoo", refit_dir, "refit")
-    elif only == "refit":
-        raise PplkitError(f"recipe {recipe.name!r} has no [refit] section", "add one (steps = 20000) or run another stage")
-    if only == "refit":
-        return result()
+        b.say(f"refit: {b.loaded_zoo.oracle.id}'s critics, {refit_config.steps:,} steps on {rollouts_path.name} "
+              f"(online share {refit_config.online_share:g}) → {refit_dir}")
+        refit_zoo(zoo_dir, [rollouts_path], refit_dir, refit_config, replace=True, progress=b.bar("refit"),
+                  command=b.command("refit"))
 
-    # ---- label
-    labels_path = out / "labels.h5"
-    config = recipe.label_config()
+    key = _key("refit", refit_config.to_dict(), {"zoo.json": b.sums["zoo.json"], "rollouts.h5": b.sums["rollouts.h5"]})
+    made = b.runner.run("refit", key, lambda: {"zoo.json": zoo_checksum(refit_dir) or ""}, refit)
+    b.files["refit-zoo"] = b.label_zoo_dir = refit_dir
+    b.sums["refit zoo.json"] = _required(made["zoo.json"], "refit zoo", refit_dir, "refit")
+
+
+def _label_stage(b: _Build) -> None:
+    """``OUT/labels.h5``: the recipe's ``[label]`` of the rollouts, by the (refit) zoo's oracle."""
+    labels_path, rollouts_path = b.out / "labels.h5", b.files["rollouts"]
+    config = b.recipe.label_config()
     if config.policies:
-        ids = _policy_ids(zoo, list(config.policies), rec.sigma)
+        ids = _policy_ids(b.loaded_zoo, list(config.policies), b.sigma)
         config = dataclasses.replace(config, policies=dict(zip(ids, config.policies.values())))
-    oracle_key = str(recipe.label.get("oracle", "oracle"))
+    b.oracle_key = oracle_key = str(b.recipe.label.get("oracle", "oracle"))
     needs_oracle = any(name != "reward" for name in config.score_names)
+    zoo_sum = b.sums.get("refit zoo.json", b.sums["zoo.json"])
 
     def label(resumable: bool) -> None:
         from pplkit.label.labeller import label_rollouts
         from pplkit.oracle.zoo_models import load_oracle
 
-        oracle = load_oracle(label_zoo_dir, oracle_key) if needs_oracle else None
-        for warning in off_target(zoo, [oracle_key]) if needs_oracle else []:  # the labeller, not only the behaviours
-            say(f"warning: labels from {warning}")
-        say(f"label: {', '.join(config.score_names)} with {oracle.id if oracle else 'no oracle'} → {labels_path}")
-        label_rollouts(rollouts_path, oracle, labels_path, config, progress=progress("label") if progress else None,
-                       command=f"pplkit build {recipe.path} (label)", executor=executor)
+        assert b.label_zoo_dir is not None  # set by the oracle stage
+        oracle = load_oracle(b.label_zoo_dir, oracle_key) if needs_oracle else None
+        for warning in off_target(b.loaded_zoo, [oracle_key]) if needs_oracle else []:  # the labeller's too
+            b.say(f"warning: labels from {warning}")
+        b.say(f"label: {', '.join(config.score_names)} with {oracle.id if oracle else 'no oracle'} → {labels_path}")
+        label_rollouts(rollouts_path, oracle, labels_path, config, progress=b.bar("label"), command=b.command("label"),
+                       executor=b.executor)
 
-    labels_sum = stages.run("label", _key("label", {**config.to_dict(), "oracle": oracle_key if needs_oracle else None},
-                                          {"rollouts.h5": rollouts_sum, "zoo.json": label_zoo_sum if needs_oracle else ""}),
-                            lambda: {"labels.h5": content_checksum(labels_path) or ""}, label)["labels.h5"]
-    files["labels"] = labels_path
-    labels_sum = _required(labels_sum, "labels file", labels_path, "label")
-    if only == "label":
-        return result()
+    key = _key("label", {**config.to_dict(), "oracle": oracle_key if needs_oracle else None},
+               {"rollouts.h5": b.sums["rollouts.h5"], "zoo.json": zoo_sum if needs_oracle else ""})
+    made = b.runner.run("label", key, lambda: {"labels.h5": content_checksum(labels_path) or ""}, label)
+    b.files["labels"] = labels_path
+    b.sums["labels.h5"] = _required(made["labels.h5"], "labels file", labels_path, "label")
 
-    # ---- images (optional): rendered from the rollouts' simulator states, after labelling
-    images_path: Path | None = None
-    images_sum = ""
-    if recipe.images:
-        images_path = out / "images.h5"
-        im = recipe.render_config()
-        segments = im.steps == "segments"
 
-        def render_images(resumable: bool) -> None:
-            from pplkit.record.journal import journal_dir
-            from pplkit.render.rollouts import render_rollouts
+def _images_stage(b: _Build) -> None:
+    """``OUT/images.h5`` (a recipe's ``[images]``): rendered from the rollouts' simulator states, after labelling."""
+    images_path, rollouts_path, labels_path = b.out / "images.h5", b.files["rollouts"], b.files["labels"]
+    im = b.recipe.render_config()
+    segments = im.steps == "segments"
 
-            assert images_path is not None
-            journal = journal_dir(images_path)
-            resume = resumable and journal.exists()
-            if journal.exists() and not resume:
-                shutil.rmtree(journal)  # a journal of other options (or --force): start over
-            say(f"images: {im.size}×{im.size} from {im.camera}, "
-                f"{'the labelled segments' if segments else 'every step'} → {images_path}{' (resuming)' if resume else ''}")
-            render_rollouts(im, rollouts_path, images_path, labels_path=labels_path if segments else None, resume=resume,
-                            executor=executor if executor is not None and not executor.in_process else None,
-                            progress=progress("images") if progress else None,
-                            command=f"pplkit build {recipe.path} (images)")
+    def render_images(resumable: bool) -> None:
+        from pplkit.record.journal import journal_dir
+        from pplkit.render.rollouts import render_rollouts
 
-        image_key = {k: v for k, v in recipe.images.items() if k != "processes"}  # processes do not change the file
-        images_sum = stages.run("images", _key("images", image_key, {"rollouts.h5": rollouts_sum,
-                                                                    "labels.h5": labels_sum if segments else ""}),
-                                lambda: {"images.h5": content_checksum(images_path) or ""}, render_images)["images.h5"]
-        files["images"] = images_path
-        images_sum = _required(images_sum, "images file", images_path, "images")
-    if only == "images":
-        return result()
+        journal = journal_dir(images_path)
+        resume = resumable and journal.exists()
+        if journal.exists() and not resume:
+            shutil.rmtree(journal)  # a journal of other options (or --force): start over
+        b.say(f"images: {im.size}×{im.size} from {im.camera}, "
+              f"{'the labelled segments' if segments else 'every step'} → {images_path}{' (resuming)' if resume else ''}")
+        executor = b.executor if b.executor is not None and not b.executor.in_process else None
+        render_rollouts(im, rollouts_path, images_path, labels_path=labels_path if segments else None, resume=resume,
+                        executor=executor, progress=b.bar("images"), command=b.command("images"))
 
-    # ---- export
-    exp = dict(recipe.export) or {"formats": ["hdf5"]}  # the stage key: the section as written
-    export_config = recipe.export_config()
-    formats = list(export_config.formats)
-    targets = {
-        "hdf5": out / "dataset.h5",
-        "cpl": out / "dataset.cpl.npz",
-        "pt": out / "dataset.pt.npz",
-        "minari": out / "minari",
-    }
+    options = {k: v for k, v in b.recipe.images.items() if k != "processes"}  # processes do not change the file
+    key = _key("images", options, {"rollouts.h5": b.sums["rollouts.h5"],
+                                   "labels.h5": b.sums["labels.h5"] if segments else ""})
+    made = b.runner.run("images", key, lambda: {"images.h5": content_checksum(images_path) or ""}, render_images)
+    b.files["images"] = images_path
+    b.sums["images.h5"] = _required(made["images.h5"], "images file", images_path, "images")
+
+
+EXPORT_TARGETS = {"hdf5": "dataset.h5", "cpl": "dataset.cpl.npz", "pt": "dataset.pt.npz", "minari": "minari"}
+
+
+def _export_stage(b: _Build) -> None:
+    """``OUT/dataset.h5`` and the recipe's other ``[export] formats``; the reference scores come from the
+    labels' zoo's oracle (the only checkpoint an export may open)."""
+    config = b.recipe.export_config()
+    formats = list(config.formats)
+    targets = {fmt: b.out / name for fmt, name in EXPORT_TARGETS.items()}
+    labels, rollouts, images = b.files["labels"], b.files["rollouts"], b.files.get("images")
+    zoo_dir, oracle_key, command = b.label_zoo_dir, b.oracle_key, b.command("export")
 
     def export(resumable: bool) -> None:
         from pplkit.export import export_cpl, export_hdf5, export_minari, export_pt
 
-        cfg, command, zoo_dir, images = export_config, f"pplkit build {recipe.path} (export)", label_zoo_dir, images_path
         writers: dict[str, Callable[[], object]] = {  # each format's call; every exporter takes the config whole
-            "hdf5": lambda: export_hdf5(cfg, labels_path, targets["hdf5"], rollouts=rollouts_path, oracle=zoo_dir,
+            "hdf5": lambda: export_hdf5(config, labels, targets["hdf5"], rollouts=rollouts, oracle=zoo_dir,
                                         oracle_policy=oracle_key, images=images, command=command),
-            "cpl": lambda: export_cpl(cfg, labels_path, targets["cpl"], rollouts=rollouts_path, images=images),
-            "pt": lambda: export_pt(cfg, labels_path, targets["pt"], rollouts=rollouts_path),
-            "minari": lambda: export_minari(cfg, labels_path, recipe.name, root=targets["minari"], rollouts=rollouts_path,
+            "cpl": lambda: export_cpl(config, labels, targets["cpl"], rollouts=rollouts, images=images),
+            "pt": lambda: export_pt(config, labels, targets["pt"], rollouts=rollouts),
+            "minari": lambda: export_minari(config, labels, b.recipe.name, root=targets["minari"], rollouts=rollouts,
                                             force=True, oracle=zoo_dir, oracle_policy=oracle_key, images=images),
         }
         if images is not None and "pt" in formats:  # hdf5, cpl and minari carry the frames
-            say(f"warning: Preference-Transformer arrays hold no images: {images_path} is not in {targets['pt']}")
+            b.say(f"warning: Preference-Transformer arrays hold no images: {images} is not in {targets['pt']}")
         for fmt in formats:
-            say(f"export: {fmt} → {targets[fmt]}")
+            b.say(f"export: {fmt} → {targets[fmt]}")
             writers[fmt]()
 
-    # the reference scores come from the labels' zoo's oracle (the only checkpoint export may open)
-    stages.run("export", _key("export", {**exp, "oracle": oracle_key}, {"labels.h5": labels_sum, "rollouts.h5": rollouts_sum,
-                                                                      "zoo.json": label_zoo_sum,
-                                                                      **({"images.h5": images_sum} if images_sum else {})}),
-               lambda: {fmt: _output_checksum(targets[fmt]) for fmt in formats}, export)
+    section = dict(b.recipe.export) or {"formats": ["hdf5"]}  # the stage key: the section as written
+    inputs = {"labels.h5": b.sums["labels.h5"], "rollouts.h5": b.sums["rollouts.h5"],
+              "zoo.json": b.sums.get("refit zoo.json", b.sums["zoo.json"]),
+              **({"images.h5": b.sums["images.h5"]} if "images.h5" in b.sums else {})}
+    b.runner.run("export", _key("export", {**section, "oracle": oracle_key}, inputs),
+                 lambda: {fmt: _output_checksum(targets[fmt]) for fmt in formats}, export)
     for fmt in formats:
-        files[fmt] = targets[fmt]
-    return result()
+        b.files[fmt] = targets[fmt]
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One stage of a build: its name, the recipe section that switches it on (``None``: always), its work."""
+
+    name: str
+    section: str | None
+    run: Callable[[_Build], None]
+
+
+# The build, in order: each stage's work reads what the ones before it made.
+BUILD_STAGES = (
+    Stage("oracle", None, _oracle_stage),
+    Stage("record", None, _record_stage),
+    Stage("refit", "refit", _refit_stage),
+    Stage("label", None, _label_stage),
+    Stage("images", "images", _images_stage),
+    Stage("export", None, _export_stage),
+)
+STAGES = tuple(stage.name for stage in BUILD_STAGES)
+SECTION_HINTS = {"refit": "add one (steps = 20000)", "images": "add one (size = 64)"}
+
+
+def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, notify: Notify | None,
+                  progress: Any, executor: Executor | None, allow_training: bool) -> BuildResult:
+    """:func:`build` with ``out`` created and locked: the stages of :data:`BUILD_STAGES` in turn."""
+    b = _Build(recipe, out, _StageRunner(BuildState(out), only, force), notify or (lambda line: None), progress,
+               executor, allow_training)
+    for stage in BUILD_STAGES:
+        if stage.section is None or getattr(recipe, stage.section):
+            stage.run(b)
+        elif only == stage.name:
+            raise PplkitError(f"recipe {recipe.name!r} has no [{stage.section}] section",
+                              f"{SECTION_HINTS[stage.name]} or run another stage")
+        if only == stage.name:
+            break
+    return BuildResult(out=out, stages=b.runner.reports, files=b.files)
 
 
 def build_many(recipes: Sequence[Recipe], outs: Sequence[Path | str | None] | None = None, *, only: str | None = None,
