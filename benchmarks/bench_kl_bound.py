@@ -31,9 +31,10 @@ def _bound(text: str) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> dict:
+    from pplkit.label import LabelConfig, build_labels
     from pplkit.label.analysis import kl_share
     from pplkit.label.critic import evaluate_kl_pair
-    from pplkit.label.labeller import LabelConfig, build_labels, load_label_oracle
+    from pplkit.label.oracle_input import load_label_oracle
     from pplkit.label.truncation import tail_values, window_of
     from pplkit.options import options_from_mapping
     from pplkit.storage.rollouts import read_rollouts
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> dict:
         kl = evaluate_kl_pair(oracle.model, r, np.arange(r.n_steps), critic)[0]
         C = tail_values(kl, r.episode_offset, r.episode_length, open_end, critic.gamma, critic.truncation_tail,
                         window_of(critic.truncation_tail, critic.tail_window, critic.gamma))
-        labels = build_labels(r, oracle, config, rollouts_path=str(args.rollouts))
+        labels = build_labels(config, r, oracle, rollouts_path=str(args.rollouts))
         runs[bound] = {"kl": kl, "C": C, "labels": labels}
     ref = runs.get(None)
     print(f"oracle {oracle.id}, alpha {oracle.alpha:.4g}; {base.segments} segments of {base.segment_length}, "

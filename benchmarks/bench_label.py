@@ -272,7 +272,7 @@ def label_end_to_end(oracle, episodes: int, steps: int, segments: int, length: i
         scores.estimate_steps = timed
         try:
             with Meter(0) as whole:
-                labels = label_rollouts(path, oracle, Path(tmp) / "labels.h5", config)
+                labels = label_rollouts(config, path, oracle, Path(tmp) / "labels.h5")
         finally:
             scores.estimate_steps = inner
     stats = labels.attrs["critic_pass"]
@@ -303,8 +303,9 @@ def main() -> int:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    from pplkit.label import LabelConfig
     from pplkit.label.critic import CriticConfig
-    from pplkit.label.labeller import LabelConfig, load_label_oracle
+    from pplkit.label.oracle_input import load_label_oracle
     from pplkit.label.scores import compute_scores
     from pplkit.label.segments import sample_segments
 

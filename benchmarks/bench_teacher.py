@@ -55,8 +55,7 @@ def main() -> int:
         torch.set_num_threads(args.threads)
     from stable_baselines3 import SAC
 
-    from pplkit.label import LabelConfig
-    from pplkit.label.labeller import ModelOracle
+    from pplkit.label import LabelConfig, ModelOracle
     from pplkit.teacher import Teacher
 
     model = SAC("MlpPolicy", ShapeEnv(), policy_kwargs=dict(net_arch=[256, 256]), seed=args.seed, device="cpu")

@@ -12,8 +12,10 @@ from rich.table import Table
 from pplkit.cli.options import with_config_options
 from pplkit.errors import PplkitError
 from pplkit.label.analysis import PlotConfig, analyze_labels, format_score, kl_share_table, plot_labels
+from pplkit.label.config import LabelConfig
 from pplkit.label.kl_bound import summary_line
-from pplkit.label.labeller import LabelConfig, label_rollouts, load_label_oracle
+from pplkit.label.labeller import label_rollouts
+from pplkit.label.oracle_input import load_label_oracle
 from pplkit.options import options_from_mapping
 from pplkit.storage.atomic import check_output_folder
 from pplkit.storage.labels import read_labels
@@ -41,7 +43,6 @@ def label(
     Example: pplkit label rollouts.h5 --score reward --segments 200 --ranked-lists 10 --out lists.h5
     """
     config = LabelConfig(**options_from_mapping(LabelConfig, options or {}, "the command line", flags=True))
-    config.check()
     loaded = load_label_oracle(config, oracle, oracle_policy)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TimeRemainingColumn(), console=console, transient=True) as bar:
@@ -57,7 +58,7 @@ def label(
                 mc_task = bar.add_task("mc-advantage rollouts (env steps)", total=total)
             bar.update(mc_task, completed=done, total=total)
 
-        result = label_rollouts(rollouts, loaded, out, config, progress=progress, mc_progress=mc_progress)
+        result = label_rollouts(config, rollouts, loaded, out, progress=progress, mc_progress=mc_progress)
     _print_result(result, out)
 
 

@@ -109,8 +109,8 @@ def test_inter_annotator_pairs_shown_either_way_round():
 def files(tmp_path_factory):
     folder = tmp_path_factory.mktemp("agree")
     write_rollouts(folder / "r.h5", synthetic_rollouts())
-    label_rollouts(folder / "r.h5", None, folder / "labels.h5",
-                   LabelConfig(scores=("reward",), segments=20, segment_length=4, seed=2))
+    label_rollouts(LabelConfig(scores=("reward",), segments=20, segment_length=4, seed=2), folder / "r.h5", None,
+                   folder / "labels.h5")
     lb = read_labels(folder / "labels.h5")
     s = lb.scores["reward"]
     better_a = s[lb.pair_a] > s[lb.pair_b]
@@ -198,8 +198,8 @@ def test_scores_computed_for_the_answers_equal_the_label_stages(tmp_path):
     SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8, 8]}, seed=0, device="cpu").save(ckpt)
     oracle = load_oracle(ckpt)
     models = ("reward", "advantage", "policy-regret")
-    label_rollouts(tmp_path / "r.h5", oracle, tmp_path / "labels.h5",
-                   LabelConfig(scores=models, segments=16, segment_length=4, seed=5))
+    label_rollouts(LabelConfig(scores=models, segments=16, segment_length=4, seed=5), tmp_path / "r.h5", oracle,
+                   tmp_path / "labels.h5")
     lb = read_labels(tmp_path / "labels.h5")
     adv = lb.scores["advantage"]
     lines = ["episode_a,start_a,episode_b,start_b,length,label"]

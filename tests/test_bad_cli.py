@@ -61,7 +61,7 @@ CASES = [
     (["label", "{rollouts}", "--score", "advantage", "--out", "{out}/l.h5"], "need an oracle"),
     (["label", "{rollouts}", "--score", "happiness", "--out", "{out}/l.h5"], "happiness"),
     (["label", "{rollouts}", "--score", "reward", "--segment-length", "10000", "--out", "{out}/l.h5"], "10000"),
-    (["label", *LABEL, "--pairing", "triangular", "--out", "{out}/l.h5"], "unknown --pairing 'triangular'"),
+    (["label", *LABEL, "--pairing", "triangular", "--out", "{out}/l.h5"], "--pairing must be one of dense, sparse, got 'triangular'"),
     (["label", "{rollouts}", "--score", "reward", "--segments", "1", "--out", "{out}/l.h5"], "--segments must be ≥ 2, got 1"),
     (["label", *LABEL, "--policy-labels", "maybe", "--out", "{out}/l.h5"], "maybe"),
     (["label", *LABEL, "--policy-shares", "nobody=1.0", "--out", "{out}/l.h5"], "nobody"),

@@ -181,7 +181,7 @@ def test_csv_layouts(rollouts, tmp_path):
 
 def test_csv_pairs_of_a_labels_file_copy_its_scores(rollouts, tmp_path):
     path, _ = rollouts
-    label_rollouts(path, None, tmp_path / "labels.h5", LabelConfig(scores=("reward",), segments=10, segment_length=4))
+    label_rollouts(LabelConfig(scores=("reward",), segments=10, segment_length=4), path, None, tmp_path / "labels.h5")
     lb = read_labels(tmp_path / "labels.h5")
     (tmp_path / "pairs.csv").write_text("pair,label\n0,a\n4,b\n")
     summary = import_labels("csv", tmp_path / "pairs.csv", path, tmp_path / "h.h5", labels=tmp_path / "labels.h5")

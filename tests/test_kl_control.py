@@ -12,11 +12,11 @@ import torch
 from typer.testing import CliRunner
 
 from pplkit.errors import PplkitError
+from pplkit.label import LabelConfig, ModelOracle, label_rollouts
 from pplkit.label.analysis import axis_label, kl_share, plot_labels, score_axis
 from pplkit.label.critic import CriticConfig, evaluate_kl, evaluate_kl_pair, evaluate_values
 from pplkit.label.critic_pass import estimate_steps
 from pplkit.label.kl_bound import DEFAULT_KL_LOG_STD_MIN, labels_differ, parse_kl_log_std_min, summary_line
-from pplkit.label.labeller import LabelConfig, ModelOracle, label_rollouts
 from pplkit.label.scores import POLICY_REGRET_PARTS, compute_scores
 from pplkit.label.segments import Segments, sample_segments
 from pplkit.options import options_from_mapping
@@ -112,7 +112,7 @@ def test_labels_file_stores_the_parts_and_validate_checks_they_add_up(model, tmp
     write_rollouts(tmp_path / "r.h5", r)
     config = LabelConfig(scores=("advantage", "policy-regret"), segments=12, segment_length=4, value_samples=4, seed=1)
     out = tmp_path / "l.h5"
-    labels = label_rollouts(tmp_path / "r.h5", ModelOracle(model), out, config)
+    labels = label_rollouts(config, tmp_path / "r.h5", ModelOracle(model), out)
     assert validate_file(out).ok, validate_file(out).problems
     back = read_labels(out)
     assert sorted(back.score_parts) == [f"policy-regret.{p}" for p in sorted(POLICY_REGRET_PARTS)]
@@ -191,8 +191,8 @@ def test_a_floor_no_step_reaches_is_bit_identical_to_none(model, tmp_path):
                        label="bradley-terry", bt_flip_rate=0.2, kl_log_std_min=None)
     runs = {}
     for name, floor in (("none", None), ("sb3", -20.0), ("below", math.floor(lowest) - 1.0)):
-        runs[name] = label_rollouts(tmp_path / "r.h5", ModelOracle(model), tmp_path / f"{name}.h5",
-                                    dataclasses.replace(base, kl_log_std_min=floor))
+        runs[name] = label_rollouts(dataclasses.replace(base, kl_log_std_min=floor), tmp_path / "r.h5", ModelOracle(model),
+                                    tmp_path / f"{name}.h5")
     shas = {n: lb.attrs["content_sha256"] for n, lb in runs.items()}
     assert len(set(shas.values())) == 1, shas  # every array, bit for bit
     report = runs["sb3"].provenance["scores"]["kl_log_std_min"]
@@ -205,16 +205,16 @@ def test_the_label_change_count_is_the_count_of_two_labellings(model, tmp_path):
     write_rollouts(tmp_path / "r.h5", r)
     floor = a_binding_floor(model, r)
     plain = LabelConfig(scores=("policy-regret",), segments=30, segment_length=4, value_samples=4, seed=5, kl_log_std_min=None)
-    median = float(np.median(label_rollouts(tmp_path / "r.h5", ModelOracle(model), tmp_path / "m.h5", plain)
+    median = float(np.median(label_rollouts(plain, tmp_path / "r.h5", ModelOracle(model), tmp_path / "m.h5")
                              .scores["policy-regret"]))
     for extra in ({}, {"label": "bradley-terry", "bt_flip_rate": 0.1}, {"skip_threshold": median, "tie_threshold": 0.01},
                   {"myopic_gamma": 0.7, "mistake_rate": 0.2}):
         base = LabelConfig(scores=("policy-regret",), segments=30, segment_length=4, value_samples=4, seed=5,
                            pairing="dense", **extra)
-        free = label_rollouts(tmp_path / "r.h5", ModelOracle(model), tmp_path / "free.h5",
-                              dataclasses.replace(base, kl_log_std_min=None))
-        floored = label_rollouts(tmp_path / "r.h5", ModelOracle(model), tmp_path / "floored.h5",
-                                 dataclasses.replace(base, kl_log_std_min=floor))
+        free = label_rollouts(dataclasses.replace(base, kl_log_std_min=None), tmp_path / "r.h5", ModelOracle(model),
+                              tmp_path / "free.h5")
+        floored = label_rollouts(dataclasses.replace(base, kl_log_std_min=floor), tmp_path / "r.h5", ModelOracle(model),
+                                 tmp_path / "floored.h5")
         report = floored.provenance["scores"]["kl_log_std_min"]
         # by hand: the same candidate pairs (same segments and pairing); a pair counts where one
         # labelling keeps it and the other skips it, or both keep it with different labels
@@ -249,7 +249,7 @@ def test_provenance_records_the_floor_and_the_default_is_cpls(model, tmp_path):
     write_rollouts(tmp_path / "r.h5", r)
     assert LabelConfig().kl_log_std_min == DEFAULT_KL_LOG_STD_MIN == -5.0
     config = LabelConfig(scores=("policy-regret",), segments=8, segment_length=4, value_samples=4)
-    labels = label_rollouts(tmp_path / "r.h5", ModelOracle(model), tmp_path / "l.h5", config)
+    labels = label_rollouts(config, tmp_path / "r.h5", ModelOracle(model), tmp_path / "l.h5")
     prov = read_labels(tmp_path / "l.h5").provenance
     assert prov["config"]["kl_log_std_min"] == -5.0
     entry = prov["scores"]["kl_log_std_min"]
@@ -258,12 +258,12 @@ def test_provenance_records_the_floor_and_the_default_is_cpls(model, tmp_path):
     assert {"kl_steps", "clamped_steps", "segments_changed", "pairs_reordered", "labels_changed"} <= set(entry)
     with h5py.File(tmp_path / "l.h5", "r") as f:
         assert f.attrs["label_definitions"] == 3
-    off = label_rollouts(tmp_path / "r.h5", ModelOracle(model), tmp_path / "off.h5",
-                         dataclasses.replace(config, kl_log_std_min=None))
+    off = label_rollouts(dataclasses.replace(config, kl_log_std_min=None), tmp_path / "r.h5", ModelOracle(model),
+                         tmp_path / "off.h5")
     assert off.provenance["scores"]["kl_log_std_min"]["min"] is None
     assert "clamped_steps" not in off.provenance["scores"]["kl_log_std_min"]
-    adv = label_rollouts(tmp_path / "r.h5", ModelOracle(model), tmp_path / "adv.h5",
-                         dataclasses.replace(config, scores=("advantage",)))
+    adv = label_rollouts(dataclasses.replace(config, scores=("advantage",)), tmp_path / "r.h5", ModelOracle(model),
+                         tmp_path / "adv.h5")
     assert adv.provenance["scores"]["kl_log_std_min"]["used"] is False and adv.score_parts == {}
     assert summary_line(adv.provenance["scores"]["kl_log_std_min"]) is None
     assert summary_line(entry).startswith("-5: ")
@@ -278,10 +278,10 @@ def test_the_floor_option_from_a_recipe_and_its_errors():
         options_from_mapping(LabelConfig, {"kl_log_std_min": 3}, "[label] of r.toml")
     with pytest.raises(PplkitError, match="'lots' is not a number or none"):
         options_from_mapping(LabelConfig, {"kl_log_std_min": "lots"}, "[label] of r.toml")
-    with pytest.raises(PplkitError, match=r"--kl-log-std-min -30.0 is outside \[-20, 2\]"):
-        LabelConfig(kl_log_std_min=-30.0).check()
-    with pytest.raises(PplkitError, match="outside"):
-        CriticConfig(kl_log_std_min=float("nan")).check()
+    with pytest.raises(PplkitError, match=r"kl-log-std-min must be in \[-20, 2\], got -30"):
+        LabelConfig(kl_log_std_min=-30.0)
+    with pytest.raises(PplkitError, match="kl-log-std-min must be a finite number, got nan"):
+        CriticConfig(kl_log_std_min=float("nan"))
 
 
 @pytest.mark.parametrize("value, fragment", [("lots", "'lots' is not a number or none"),
@@ -332,8 +332,8 @@ def test_cli_label_prints_the_kl_share_and_the_floor_within_80_columns(model, tm
 def test_kl_share_by_hand(model, tmp_path):
     r = mixed()
     write_rollouts(tmp_path / "r.h5", r)
-    labels = label_rollouts(tmp_path / "r.h5", ModelOracle(model), tmp_path / "l.h5",
-                            LabelConfig(scores=("policy-regret",), segments=16, segment_length=4, value_samples=4))
+    labels = label_rollouts(LabelConfig(scores=("policy-regret",), segments=16, segment_length=4, value_samples=4),
+                            tmp_path / "r.h5", ModelOracle(model), tmp_path / "l.h5")
     share = kl_share(labels)
     p = {n: labels.score_parts[f"policy-regret.{n}"] for n in POLICY_REGRET_PARTS}
     for row, pol in enumerate(labels.policies):
@@ -364,9 +364,9 @@ def test_heavy_tailed_scores_get_a_symlog_axis_and_the_label_says_so(model, tmp_
 
     r = mixed()
     write_rollouts(tmp_path / "r.h5", r)
-    labels = label_rollouts(tmp_path / "r.h5", ModelOracle(model), tmp_path / "l.h5",
-                            LabelConfig(scores=("policy-regret", "advantage"), segments=16, segment_length=4,
-                                        value_samples=4))
+    labels = label_rollouts(LabelConfig(scores=("policy-regret", "advantage"), segments=16, segment_length=4,
+                                        value_samples=4), tmp_path / "r.h5", ModelOracle(model),
+                            tmp_path / "l.h5")
     n = labels.n_segments
     labels.scores["policy-regret"] = np.where(np.arange(n) % 2 == 0, rng.normal(0, 1, n), -np.exp(rng.uniform(5, 15, n)))
     labels.scores["advantage"] = rng.normal(size=n)

@@ -13,8 +13,10 @@ from typer.testing import CliRunner
 from pplkit._version import __version__
 from pplkit.cli.app import app
 from pplkit.errors import PplkitError
-from pplkit.label.analysis import analyze_labels, score_agreement
-from pplkit.label.labeller import LabelConfig, ModelOracle, label_rollouts
+from pplkit.label import LabelConfig, ModelOracle, label_rollouts
+from pplkit.label.analysis import PlotConfig, analyze_labels, score_agreement
+from pplkit.label.critic import CriticConfig
+from pplkit.label.preferences import LabelModelConfig
 from pplkit.storage.labels import read_labels
 from pplkit.storage.rollouts import read_rollouts, write_rollouts
 from pplkit.storage.validate import validate_file
@@ -53,7 +55,7 @@ FULL = LabelConfig(scores=("advantage", "reward", "advantage-td", "policy-regret
 
 def test_label_file_is_valid_and_has_full_provenance(files, model, tmp_path):
     out = tmp_path / "labels.h5"
-    labels = label_rollouts(files / "mixed.h5", oracle(model), out, FULL)
+    labels = label_rollouts(FULL, files / "mixed.h5", oracle(model), out)
     report = validate_file(out)
     assert report.ok, report.problems
     back = read_labels(out)
@@ -85,13 +87,13 @@ def test_labels_record_their_definitions_and_the_truncation_tail(files, model, t
     from pplkit.label.scores import compute_scores
 
     out = tmp_path / "labels.h5"
-    labels = label_rollouts(files / "mixed.h5", oracle(model), out, FULL)
+    labels = label_rollouts(FULL, files / "mixed.h5", oracle(model), out)
     with h5py.File(out, "r") as f:
         assert f.attrs["label_definitions"] == 3
         assert np.isnan(f["policy_labels"].attrs["noise_sigma"])  # true labels: no σ (the schema's missing float)
     tail = labels.provenance["scores"]["truncation_tail"]
     assert tail["method"] == "bootstrap" and tail["window"] == 100 and tail["used"] is True
-    zero = label_rollouts(files / "mixed.h5", oracle(model), tmp_path / "zero.h5", dataclasses.replace(FULL, truncation_tail="zero"))
+    zero = label_rollouts(dataclasses.replace(FULL, truncation_tail="zero"), files / "mixed.h5", oracle(model), tmp_path / "zero.h5")
     assert zero.provenance["scores"]["truncation_tail"]["method"] == "zero"
     # the labelled scores are the scores module's, with the tail asked for
     r = read_rollouts(files / "mixed.h5")
@@ -121,7 +123,7 @@ def test_labels_record_their_definitions_and_the_truncation_tail(files, model, t
 
 def test_bradley_terry_flip_rate_is_solved_and_recorded(files, model, tmp_path):
     config = dataclasses.replace(FULL, label="bradley-terry", bt_flip_rate=0.2)
-    labels = label_rollouts(files / "mixed.h5", oracle(model), tmp_path / "bt.h5", config)
+    labels = label_rollouts(config, files / "mixed.h5", oracle(model), tmp_path / "bt.h5")
     bt = labels.provenance["label"]["bradley_terry"]
     assert bt["parameter"] == "bt_flip_rate" and bt["value"] == 0.2 and bt["temperature"] > 0
     p = labels.probability
@@ -131,15 +133,15 @@ def test_bradley_terry_flip_rate_is_solved_and_recorded(files, model, tmp_path):
 
 
 def test_same_inputs_same_arrays(files, model, tmp_path):
-    a = label_rollouts(files / "mixed.h5", oracle(model), tmp_path / "a.h5", FULL)
-    b = label_rollouts(files / "mixed.h5", oracle(tiny_sac(seed=1, alpha=0.1)), tmp_path / "b.h5", FULL)
-    c = label_rollouts(files / "mixed.h5", oracle(model), tmp_path / "c.h5", dataclasses.replace(FULL, seed=4))
+    a = label_rollouts(FULL, files / "mixed.h5", oracle(model), tmp_path / "a.h5")
+    b = label_rollouts(FULL, files / "mixed.h5", oracle(tiny_sac(seed=1, alpha=0.1)), tmp_path / "b.h5")
+    c = label_rollouts(dataclasses.replace(FULL, seed=4), files / "mixed.h5", oracle(model), tmp_path / "c.h5")
     assert a.attrs["content_sha256"] == b.attrs["content_sha256"] != c.attrs["content_sha256"]
 
 
 def test_reward_only_needs_no_oracle_and_has_no_stderr(files, tmp_path):
     config = LabelConfig(scores=("reward",), segments=10, segment_length=5, gamma=0.9)
-    labels = label_rollouts(files / "mixed.h5", None, tmp_path / "r.h5", config)
+    labels = label_rollouts(config, files / "mixed.h5", None, tmp_path / "r.h5")
     assert labels.flip_probability is None and labels.scores_stderr == {}
     assert labels.provenance["oracle"] is None
     r = synthetic_rollouts(lengths=(30, 24, 20, 26, 16), episode_policy=(0, 1, 2, 0, 1), policies=default_policies()[:3], seed=2)
@@ -151,7 +153,7 @@ def test_reward_only_needs_no_oracle_and_has_no_stderr(files, tmp_path):
 
 def test_myopic_teacher_score_by_hand(files, tmp_path):
     config = LabelConfig(scores=("reward",), segments=12, segment_length=4, gamma=0.9, myopic_gamma=0.5, pairing="dense")
-    labels = label_rollouts(files / "mixed.h5", None, tmp_path / "m.h5", config)
+    labels = label_rollouts(config, files / "mixed.h5", None, tmp_path / "m.h5")
     r = synthetic_rollouts(lengths=(30, 24, 20, 26, 16), episode_policy=(0, 1, 2, 0, 1), policies=default_policies()[:3], seed=2)
     myopic = labels.scores["reward-myopic"]
     for k in range(12):
@@ -167,7 +169,7 @@ def test_myopic_teacher_score_by_hand(files, tmp_path):
 def test_heterogeneous_mix_and_monte_carlo_kl_kinds(files, model, tmp_path):
     config = LabelConfig(scores=("policy-regret",), segments=20, segment_length=5, value_samples=4,
                          policies={"sac-a": 0.5, "sac-a+gauss0.30": 0.25, "random": 0.25})
-    labels = label_rollouts(files / "mixed.h5", oracle(model), tmp_path / "h.h5", config)
+    labels = label_rollouts(config, files / "mixed.h5", oracle(model), tmp_path / "h.h5")
     counts = np.bincount(labels.segment_policy, minlength=3).tolist()
     assert counts == [10, 5, 5]
     assert np.all(np.isfinite(labels.scores["policy-regret"]))
@@ -177,7 +179,7 @@ def test_heterogeneous_mix_and_monte_carlo_kl_kinds(files, model, tmp_path):
 
 
 def test_analysis_agreement_by_hand(files, model, tmp_path):
-    labels = label_rollouts(files / "mixed.h5", oracle(model), tmp_path / "x.h5", FULL)
+    labels = label_rollouts(FULL, files / "mixed.h5", oracle(model), tmp_path / "x.h5")
     agree = score_agreement(labels)
     i, j = agree["models"].index("advantage"), agree["models"].index("reward")
     sa = np.sign(labels.scores["advantage"][labels.pair_a] - labels.scores["advantage"][labels.pair_b])
@@ -189,17 +191,71 @@ def test_analysis_agreement_by_hand(files, model, tmp_path):
 
 def test_library_errors_leave_no_file(files, model, tmp_path):
     out = tmp_path / "none.h5"
-    cases = [
-        (LabelConfig(scores=("reward",), segments=10, segment_length=5, skip_threshold=1e9), "skips every one"),
-        (LabelConfig(scores=("advantage",), segments=10, segment_length=5), "need an oracle"),
-        (LabelConfig(scores=("reward",), label_score="advantage", segments=10), "is not among the --score models"),
-        (LabelConfig(scores=("advantage-td",), myopic_gamma=0.9, segments=10), "needs a per-step score"),
-        (LabelConfig(scores=("reward",), segments=10, policy_label_noise=0.1), "needs --policy-labels noisy"),
+    cases = [  # the first two are refused by the labelling, the others when the config is built
+        (dict(scores=("reward",), segments=10, segment_length=5, skip_threshold=1e9), "skips every one"),
+        (dict(scores=("advantage",), segments=10, segment_length=5), "need an oracle"),
+        (dict(scores=("reward",), label_score="advantage", segments=10), "is not among the --score models"),
+        (dict(scores=("advantage-td",), myopic_gamma=0.9, segments=10), "needs a per-step score"),
+        (dict(scores=("reward",), segments=10, policy_label_noise=0.1), "needs --policy-labels noisy"),
     ]
-    for config, fragment in cases:
+    for options, fragment in cases:
         with pytest.raises(PplkitError, match=fragment):
-            label_rollouts(files / "mixed.h5", None, out, config)
+            label_rollouts(LabelConfig(**options), files / "mixed.h5", None, out)
         assert not out.exists()
+    LabelConfig(**cases[0][0])  # these two are valid configs
+    LabelConfig(**cases[1][0])
+
+
+def test_the_config_is_checked_once_when_built_and_never_again(files, tmp_path, monkeypatch):
+    # declared ranges, then the cross-field rules, at construction (dataclasses.replace builds anew)
+    for options, fragment in [(dict(segments=1), "segments must be ≥ 2, got 1"),
+                              (dict(pairing="triangular"), "pairing must be one of dense, sparse, got 'triangular'"),
+                              (dict(gamma=1.5), r"gamma must be in \(0, 1\], got 1.5"),
+                              (dict(seed=-1), r"seed must be in \[0, 4294967295\], got -1"),
+                              (dict(policy_labels="maybe"), "policy-labels must be one of true, pseudo, noisy"),
+                              (dict(scores=("policy-regret",), gamma=1.0), "--truncation-tail bootstrap needs γ < 1"),
+                              (dict(scores=("reward",), truncation_tail="zero", tail_window=10), "--tail-window only applies"),
+                              (dict(label="bradley-terry", temperature=1.0, beta=2.0), "--temperature and --beta both"),
+                              (dict(ranked_lists=2, pairing="dense"), "--ranked-lists makes its own pairs"),
+                              (dict(compression="none"), "unknown --compression 'none'"),
+                              (dict(policy_labels="noisy"), "--policy-labels noisy needs --policy-label-noise σ > 0"),
+                              (dict(policy_labels="true", policy_label_noise=0.1), "only applies to --policy-labels noisy"),
+                              (dict(policy_labels="noisy", policy_label_noise=0.0), r"needs --policy-label-noise σ > 0 \(got 0.0\)")]:
+        with pytest.raises(PplkitError, match=fragment):
+            LabelConfig(**options)
+    with pytest.raises(PplkitError, match=r"bins must be in \(0, 10000\], got 0"):
+        PlotConfig(bins=0)  # pplkit plot's numbers, likewise
+    assert LabelConfig(scores=("policy-regret",), gamma=1.0, truncation_tail="zero").gamma == 1.0
+    assert LabelConfig(scores=("reward",), gamma=1.0).gamma == 1.0  # bootstrap at γ = 1 only matters to policy-regret
+    with pytest.raises(PplkitError, match="mistake-rate must be in"):
+        dataclasses.replace(LabelConfig(), mistake_rate=2.0)
+    # the command line refuses the same value the same way (named by its flag)
+    result = runner.invoke(app, ["label", str(files / "mixed.h5"), "--score", "reward", "--segments", "1",
+                                 "--out", str(tmp_path / "x.h5")])
+    assert result.exit_code == 2 and "--segments must be ≥ 2, got 1" in result.output
+    # a built config is labelled without being checked again: with its checks broken, labelling still runs
+    config = LabelConfig(scores=("reward",), segments=10, segment_length=5)
+    # its derived settings are built (and so checked) once per config, then reused
+    assert config.critic_config() is config.critic_config() and config.teacher() is config.teacher()
+
+    def broken(self):
+        raise AssertionError(f"a {type(self).__name__} was checked again")
+
+    for cls in (LabelConfig, CriticConfig, LabelModelConfig):
+        monkeypatch.setattr(cls, "check_rules", broken)
+    labels = label_rollouts(config, files / "mixed.h5", None, tmp_path / "once.h5")
+    assert labels.n_pairs == 5 and (tmp_path / "once.h5").exists()
+
+
+def test_public_names_the_docs_use():
+    import pplkit.label
+    import pplkit.label.labeller
+    from pplkit.label.config import LabelConfig as FromConfig
+    from pplkit.label.oracle_input import ModelOracle as FromOracleInput
+
+    assert pplkit.label.ModelOracle is FromOracleInput  # docs/LABELS.md, docs/TEACHER.md
+    assert pplkit.label.LabelConfig is FromConfig is pplkit.label.labeller.LabelConfig  # the old import path works
+    assert callable(pplkit.label.label_rollouts) and callable(pplkit.label.build_labels)
 
 
 # ---------------------------------------------------------------- CLI
@@ -290,7 +346,7 @@ def test_cli_reward_only_without_oracle(files, tmp_path):
             ["--score", "policy-regret", "--oracle", "ORACLE", "--gamma", "1"],
             "--truncation-tail bootstrap needs γ < 1",
         ),
-        ("mixed.h5", ["--score", "reward", "--truncation-tail", "mean"], "unknown --truncation-tail 'mean'"),
+        ("mixed.h5", ["--score", "reward", "--truncation-tail", "mean"], "--truncation-tail must be one of bootstrap, zero, got 'mean'"),
     ],
 )
 def test_cli_errors_are_one_line_exit_2_and_no_file(files, tmp_path, rollouts, args, fragment):

@@ -287,7 +287,7 @@ def test_units_in_worker_processes_give_the_same_file(cheetah, tmp_path):
                          gamma=GAMMA, value_samples=N, mc_rollouts=K, mc_horizon=H)
     seen = []
     with ProcessExecutor(2) as ex:
-        labels = label_rollouts(cheetah / "rollouts.h5", load_oracle(cheetah / "zoo"), tmp_path / "p.h5", config,
+        labels = label_rollouts(config, cheetah / "rollouts.h5", load_oracle(cheetah / "zoo"), tmp_path / "p.h5",
                                 executor=ex, mc_progress=lambda done, total: seen.append((done, total)))
     here = read_labels(cheetah / "labels.h5")
     np.testing.assert_array_equal(labels.scores["mc-advantage"], here.scores["mc-advantage"])

@@ -1,21 +1,16 @@
-"""pplkit.label.preferences: label models, B-Pref corruptions, flip probability, policy labels."""
+"""pplkit.label.preferences and policy_labels: label models, B-Pref corruptions, flip probability, policy labels."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from pplkit.errors import PplkitError
-from pplkit.label.preferences import (
-    TeacherConfig,
-    flip_probability,
-    label_pairs,
-    make_policy_labels,
-    policy_label_noise,
-    sigmoid,
-)
+from pplkit.label.policy_labels import make_policy_labels, policy_label_noise
+from pplkit.label.preferences import LabelModelConfig, flip_probability, label_pairs, sigmoid
 from pplkit.label.segments import Segments, sample_segments
 from tests.fixtures_rollouts import default_policies, synthetic_rollouts
 
@@ -28,20 +23,20 @@ def rng(seed=0):
 
 
 def test_deterministic_labels_and_ties():
-    out = label_pairs(A, B, TeacherConfig(), rng())
+    out = label_pairs(A, B, LabelModelConfig(), rng())
     assert out.label.tolist() == [1.0, 0.0, 0.5, 1.0, 0.0]
     assert out.probability.tolist() == [1.0, 0.0, 0.5, 1.0, 0.0]
     assert out.label.dtype == np.float32 and out.keep.all()
-    out = label_pairs(A, B, TeacherConfig(tie_threshold=0.1), rng())
+    out = label_pairs(A, B, LabelModelConfig(tie_threshold=0.1), rng())
     assert out.label.tolist() == [1.0, 0.0, 0.5, 0.5, 0.0]
     assert out.tie.tolist() == [False, False, True, True, False]
     # |Δ| = 0.5 exactly at the threshold is a tie (≤).
-    assert label_pairs(A, B, TeacherConfig(tie_threshold=0.5), rng()).label.tolist() == [1.0, 0.0, 0.5, 0.5, 0.5]
+    assert label_pairs(A, B, LabelModelConfig(tie_threshold=0.5), rng()).label.tolist() == [1.0, 0.0, 0.5, 0.5, 0.5]
 
 
 def test_bradley_terry_probability_and_seeded_sample():
     # B-Pref's β = 2 (what `temperature=2.0` meant before label definitions 2): P = σ(2 ΔS).
-    teacher = TeacherConfig(model="bradley-terry", beta=2.0)
+    teacher = LabelModelConfig(model="bradley-terry", beta=2.0)
     out = label_pairs(A, B, teacher, rng(5))
     assert out.temperature == 0.5
     delta = A - B
@@ -55,48 +50,49 @@ def test_bradley_terry_probability_and_seeded_sample():
     again = label_pairs(A, B, teacher, rng(5))
     assert np.array_equal(out.label, again.label)
     # Many pairs with P = sigmoid(1) ≈ 0.731: the sample follows P.
-    many = label_pairs(np.ones(20000), np.zeros(20000), TeacherConfig(model="bradley-terry"), rng(1))
+    many = label_pairs(np.ones(20000), np.zeros(20000), LabelModelConfig(model="bradley-terry"), rng(1))
     assert abs(many.label.mean() - sigmoid(1.0)) < 0.015
 
 
 def test_temperature_divides_and_beta_multiplies():
     # τ is a temperature: P = σ(ΔS/τ), larger τ = noisier; β is its inverse, P = σ(β ΔS).
     delta = A - B
-    hot = label_pairs(A, B, TeacherConfig(model="bradley-terry", temperature=4.0), rng(5))
+    hot = label_pairs(A, B, LabelModelConfig(model="bradley-terry", temperature=4.0), rng(5))
     np.testing.assert_allclose(hot.probability[[0, 1, 3, 4]], 1 / (1 + np.exp(-delta[[0, 1, 3, 4]] / 4.0)), rtol=1e-12)
-    sharp = label_pairs(A, B, TeacherConfig(model="bradley-terry", beta=4.0), rng(5))
+    sharp = label_pairs(A, B, LabelModelConfig(model="bradley-terry", beta=4.0), rng(5))
     np.testing.assert_allclose(sharp.probability[[0, 1, 3, 4]], 1 / (1 + np.exp(-4.0 * delta[[0, 1, 3, 4]])), rtol=1e-12)
     assert hot.temperature == 4.0 and sharp.temperature == 0.25
     assert abs(hot.probability[0] - 0.5) < abs(sharp.probability[0] - 0.5)  # a higher temperature is noisier
-    assert TeacherConfig(model="bradley-terry").fixed_temperature() == 1.0
-    assert TeacherConfig(model="bradley-terry", beta=2.0).bt_parameter == ("beta", 2.0)
+    assert LabelModelConfig(model="bradley-terry").fixed_temperature() == 1.0
+    assert LabelModelConfig(model="bradley-terry", beta=2.0).bt_parameter == ("beta", 2.0)
 
 
 def test_flip_rate_solves_the_temperature_on_any_score_scale():
     gen = np.random.default_rng(3)
     a, b = gen.normal(size=5000), gen.normal(size=5000)
     for scale in (1e-3, 1.0, 1e4):  # the same labels whatever the units of the scores
-        out = label_pairs(scale * a, scale * b, TeacherConfig(model="bradley-terry", bt_flip_rate=0.1), rng(2))
+        out = label_pairs(scale * a, scale * b, LabelModelConfig(model="bradley-terry", bt_flip_rate=0.1), rng(2))
         flip = np.minimum(out.probability, 1 - out.probability)
         assert flip.mean() == pytest.approx(0.1, abs=1e-9)
-        assert out.temperature == pytest.approx(scale * label_pairs(a, b, TeacherConfig(model="bradley-terry", bt_flip_rate=0.1),
+        assert out.temperature == pytest.approx(scale * label_pairs(a, b, LabelModelConfig(model="bradley-terry", bt_flip_rate=0.1),
                                                                      rng(2)).temperature, rel=1e-9)
         # the labels disagree with the sign of ΔS about as often as asked
         against = (out.label == 1.0) != (a > b)
         assert abs(against.mean() - 0.1) < 0.015
     # ties (|ΔS| ≤ δ) are labelled 0.5 and left out of the mean
-    tied = label_pairs(np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 0.0]), TeacherConfig(model="bradley-terry", bt_flip_rate=0.3), rng())
+    tied = label_pairs(np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 0.0]),
+                       LabelModelConfig(model="bradley-terry", bt_flip_rate=0.3), rng())
     assert tied.probability[:2].tolist() == [0.5, 0.5] and min(tied.probability[2], 1 - tied.probability[2]) == pytest.approx(0.3)
     with pytest.raises(PplkitError, match="needs labelled pairs"):
-        label_pairs(np.array([1.0, 2.0]), np.array([1.0, 2.0]), TeacherConfig(model="bradley-terry", bt_flip_rate=0.3), rng())
+        label_pairs(np.array([1.0, 2.0]), np.array([1.0, 2.0]), LabelModelConfig(model="bradley-terry", bt_flip_rate=0.3), rng())
 
 
 def test_mistakes_flip_labels_and_mix_the_probability():
-    out = label_pairs(A, B, TeacherConfig(mistake_rate=1.0), rng())
+    out = label_pairs(A, B, LabelModelConfig(mistake_rate=1.0), rng())
     assert out.label.tolist() == [0.0, 1.0, 0.5, 0.0, 1.0]  # the tie is never flipped
     assert out.probability.tolist() == [0.0, 1.0, 0.5, 0.0, 1.0]
     eps = 0.3
-    out = label_pairs(A, B, TeacherConfig(mistake_rate=eps), rng(2))
+    out = label_pairs(A, B, LabelModelConfig(mistake_rate=eps), rng(2))
     gen = rng(2)
     gen.random(5)
     flipped = gen.random(5) < eps
@@ -110,36 +106,40 @@ def test_mistakes_flip_labels_and_mix_the_probability():
 def test_skip_threshold_drops_pairs_with_both_scores_low():
     a = np.array([-1.0, 2.0, -3.0, 0.0])
     b = np.array([-2.0, -5.0, 1.0, -0.1])
-    out = label_pairs(a, b, TeacherConfig(skip_threshold=0.0), rng())
+    out = label_pairs(a, b, LabelModelConfig(skip_threshold=0.0), rng())
     # B-Pref keeps max(S_a, S_b) > δ_skip: the last pair (max = 0) is skipped too.
     assert out.keep.tolist() == [False, True, True, False]
     assert out.label.tolist() == [1.0, 0.0]
     # Draws are per candidate pair: skipping does not shift the other pairs' randomness.
-    bt = TeacherConfig(model="bradley-terry")
+    bt = LabelModelConfig(model="bradley-terry")
     full = label_pairs(a, b, bt, rng(3))
-    skipped = label_pairs(a, b, TeacherConfig(model="bradley-terry", skip_threshold=0.0), rng(3))
+    skipped = label_pairs(a, b, LabelModelConfig(model="bradley-terry", skip_threshold=0.0), rng(3))
     assert skipped.label.tolist() == full.label[[1, 2]].tolist()
 
 
 def test_myopic_scores_drive_the_rule_but_ties_use_the_plain_scores():
     # Plain scores favour a; the myopic ones favour b: B-Pref's rule uses the myopic ones.
-    out = label_pairs(np.array([2.0, 1.0]), np.array([1.0, 1.0]), TeacherConfig(), rng(),
+    out = label_pairs(np.array([2.0, 1.0]), np.array([1.0, 1.0]), LabelModelConfig(), rng(),
                       teacher_a=np.array([0.5, 3.0]), teacher_b=np.array([0.9, 1.0]))
     assert out.label.tolist() == [0.0, 0.5]
 
 
-def test_teacher_config_errors():
-    for bad, fragment in [(TeacherConfig(model="plackett"), "unknown label model"),
-                          (TeacherConfig(model="bradley-terry", temperature=0.0), "--temperature 0.0"),
-                          (TeacherConfig(model="bradley-terry", beta=-1.0), "--beta -1.0"),
-                          (TeacherConfig(model="bradley-terry", bt_flip_rate=0.5), "--bt-flip-rate 0.5 is outside"),
-                          (TeacherConfig(model="bradley-terry", temperature=1.0, beta=1.0), "--temperature and --beta both"),
-                          (TeacherConfig(temperature=2.0), "only applies to --label bradley-terry"),
-                          (TeacherConfig(mistake_rate=1.5), "--mistake-rate 1.5"),
-                          (TeacherConfig(tie_threshold=-1), "--tie-threshold -1"),
-                          (TeacherConfig(myopic_gamma=0.0), "--myopic-gamma 0.0")]:
+def test_label_model_config_is_checked_when_built():
+    for bad, fragment in [(dict(model="plackett"), "model must be one of deterministic, bradley-terry, got 'plackett'"),
+                          (dict(model="bradley-terry", temperature=0.0), "temperature must be positive, got 0"),
+                          (dict(model="bradley-terry", beta=-1.0), "beta must be positive, got -1"),
+                          (dict(model="bradley-terry", bt_flip_rate=0.5), r"bt-flip-rate must be in \(0, 0.5\), got 0.5"),
+                          (dict(model="bradley-terry", temperature=1.0, beta=1.0), "--temperature and --beta both"),
+                          (dict(temperature=2.0), "only applies to --label bradley-terry"),
+                          (dict(mistake_rate=1.5), r"mistake-rate must be in \[0, 1\], got 1.5"),
+                          (dict(tie_threshold=-1), "tie-threshold must be ≥ 0, got -1"),
+                          (dict(skip_threshold=float("inf")), "skip-threshold must be a finite number, got inf"),
+                          (dict(myopic_gamma=0.0), r"myopic-gamma must be in \(0, 1\], got 0")]:
         with pytest.raises(PplkitError, match=fragment):
-            bad.check()
+            LabelModelConfig(**bad)
+    ok = LabelModelConfig(model="bradley-terry", beta=2.0)
+    with pytest.raises(PplkitError, match="tie-threshold must be ≥ 0"):  # dataclasses.replace builds, so checks, anew
+        dataclasses.replace(ok, tie_threshold=-0.5)
 
 
 def test_flip_probability_normal_approximation():

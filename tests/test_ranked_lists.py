@@ -9,7 +9,7 @@ import pytest
 import pplkit
 from pplkit.errors import PplkitError
 from pplkit.label.labeller import LabelConfig, label_rollouts
-from pplkit.label.preferences import TeacherConfig
+from pplkit.label.preferences import LabelModelConfig
 from pplkit.label.ranked_lists import (
     build_list,
     expected_comparisons,
@@ -72,7 +72,7 @@ def test_a_built_list_is_sorted_and_within_the_comparison_bound():
 
 def test_scripted_lists_tie_groups_and_their_pairs():
     scores = np.array([3.0, 1.0, 3.0, 2.0, 0.0, 2.0])
-    lists = scripted_lists(scores, scores, 1, TeacherConfig(), seed=0, max_pairs=100)
+    lists = scripted_lists(scores, scores, 1, LabelModelConfig(), seed=0, max_pairs=100)
     assert lists.groups == [[[0, 2], [3, 5], [1], [4]]]
     arrays = lists.arrays()
     np.testing.assert_array_equal(arrays["ranked_lists/segment"], [0, 2, 3, 5, 1, 4])
@@ -92,14 +92,14 @@ def test_split_and_refusals():
     with pytest.raises(PplkitError, match="needs two segments a list"):
         split_into_lists(5, 3)
     with pytest.raises(PplkitError, match="limit 10"):
-        scripted_lists(np.arange(10.0), np.arange(10.0), 1, TeacherConfig(), 0, max_pairs=10)
+        scripted_lists(np.arange(10.0), np.arange(10.0), 1, LabelModelConfig(), 0, max_pairs=10)
     with pytest.raises(PplkitError, match="--skip-threshold does not apply"):
-        scripted_lists(np.arange(10.0), np.arange(10.0), 1, TeacherConfig(skip_threshold=0.0), 0, max_pairs=100)
+        scripted_lists(np.arange(10.0), np.arange(10.0), 1, LabelModelConfig(skip_threshold=0.0), 0, max_pairs=100)
 
 
 def test_bradley_terry_lists_are_seeded_and_noisy():
     scores = np.linspace(0, 1, 30)
-    bt = TeacherConfig(model="bradley-terry", temperature=0.5)
+    bt = LabelModelConfig(model="bradley-terry", temperature=0.5)
     one = scripted_lists(scores, scores, 2, bt, seed=3, max_pairs=1000)
     two = scripted_lists(scores, scores, 2, bt, seed=3, max_pairs=1000)
     assert one.groups == two.groups and one.temperature == 0.5
@@ -115,7 +115,7 @@ def labelled(tmp_path_factory):
     r = synthetic_rollouts()
     write_rollouts(folder / "r.h5", r)
     config = LabelConfig(scores=("reward",), segments=20, segment_length=4, ranked_lists=3, seed=1)
-    label_rollouts(folder / "r.h5", None, folder / "lists.h5", config)
+    label_rollouts(config, folder / "r.h5", None, folder / "lists.h5")
     return folder, r
 
 

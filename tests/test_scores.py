@@ -394,7 +394,17 @@ def test_score_model_errors(model):
     wide = synthetic_rollouts(lengths=(8,), act_space=gym.spaces.Box(-1, 1, (4,), np.float32))
     with pytest.raises(PplkitError, match="action space"):
         compute_scores(["advantage"], wide, segments_at(wide, [0], [0], 4), model=model, alpha=ALPHA)
-    for bad, fragment in [(CriticConfig(gamma=1.5), "--gamma 1.5"), (CriticConfig(value_samples=1), "--value-samples 1"),
-                          (CriticConfig(q_reduce="max"), "--q-reduce 'max'")]:
+    # a CriticConfig is checked when built, so compute_scores never receives a bad one
+    for bad, fragment in [(dict(gamma=1.5), r"gamma must be in \(0, 1\], got 1.5"),
+                          (dict(gamma=0.0), r"gamma must be in \(0, 1\], got 0"),
+                          (dict(value_samples=1), "value-samples must be ≥ 2, got 1"),
+                          (dict(q_reduce="max"), "q-reduce must be one of mean, min, got 'max'"),
+                          (dict(kl_samples=0), "kl-samples must be positive, got 0"),
+                          (dict(batch_size=0), "batch-size must be positive, got 0"),
+                          (dict(seed=-1), "seed must be in \\[0, 4294967295\\], got -1"),
+                          (dict(truncation_tail="mean"), "truncation-tail must be one of bootstrap, zero, got 'mean'"),
+                          (dict(tail_window=0), "tail-window must be positive, got 0"),
+                          (dict(truncation_tail="zero", tail_window=10), "--tail-window only applies to --truncation-tail bootstrap")]:
         with pytest.raises(PplkitError, match=fragment):
-            compute_scores(["advantage"], r, seg, model=model, alpha=ALPHA, config=bad)
+            CriticConfig(**bad)
+    assert CriticConfig(gamma=1.0).gamma == 1.0  # γ = 1 is a discount (policy-regret's bootstrap tail refuses it: LabelConfig)

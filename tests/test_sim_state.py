@@ -114,7 +114,7 @@ def test_exports_carry_the_states_and_the_loader_leaves_them_on_disk(tmp_path):
 
     desc = describe_env("HalfCheetah-v5", max_episode_steps=80)
     record_rollouts(desc, random_behaviour(make_env(desc).action_space), episodes=3, out=tmp_path / "r.h5")
-    label_rollouts(tmp_path / "r.h5", None, tmp_path / "l.h5", LabelConfig(scores=("reward",), segments=20, segment_length=16))
+    label_rollouts(LabelConfig(scores=("reward",), segments=20, segment_length=16), tmp_path / "r.h5", None, tmp_path / "l.h5")
     export_hdf5(tmp_path / "l.h5", tmp_path / "d.h5")
     r, exported = read_rollouts(tmp_path / "r.h5"), read_rollouts(tmp_path / "d.h5")
     np.testing.assert_array_equal(exported.sim_state, r.sim_state)

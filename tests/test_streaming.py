@@ -23,7 +23,7 @@ import pplkit.storage.h5 as h5
 import pplkit.storage.views as views
 from pplkit.errors import DatasetFileError
 from pplkit.export.hdf5 import export_hdf5
-from pplkit.label.labeller import LabelConfig, ModelOracle, build_labels, label_rollouts
+from pplkit.label import LabelConfig, ModelOracle, build_labels, label_rollouts
 from pplkit.storage.checksums import ArrayHasher, array_sha256, content_sha256
 from pplkit.storage.h5 import ArraySource, RowBlocks, read_arrays, write_h5
 from pplkit.storage.labels import write_labels
@@ -210,8 +210,8 @@ def test_label_from_disk_equals_labelling_in_memory(tmp_path, model, monkeypatch
     oracle = ModelOracle(model, id="tiny", sha256="ab" * 32, path="/zoo/o.zip")
     config = LabelConfig(scores=("advantage", "policy-regret", "reward"), label_score="advantage", segments=30,
                          segment_length=8, value_samples=8, policy_labels="true", seed=4, batch_size=512)
-    written = label_rollouts(tmp_path / "r.h5", oracle, tmp_path / "l.h5", config)
-    in_memory = build_labels(read_rollouts(tmp_path / "r.h5"), oracle, config, rollouts_path=str((tmp_path / "r.h5").resolve()))
+    written = label_rollouts(config, tmp_path / "r.h5", oracle, tmp_path / "l.h5")
+    in_memory = build_labels(config, read_rollouts(tmp_path / "r.h5"), oracle, rollouts_path=str((tmp_path / "r.h5").resolve()))
     digest = write_labels(tmp_path / "l2.h5", in_memory)
     assert written.attrs["content_sha256"] == digest
 
@@ -253,7 +253,7 @@ MEMORY_CODE = textwrap.dedent("""
     from pplkit.label.labeller import LabelConfig, label_rollouts
     config = LabelConfig(scores=("reward",), segments=200, segment_length=16, seed=0)
     tracemalloc.start()
-    label_rollouts(Path(sys.argv[1]), None, Path(sys.argv[2]), config)
+    label_rollouts(config, Path(sys.argv[1]), None, Path(sys.argv[2]))
     print(tracemalloc.get_traced_memory()[1])
 """)
 

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from pplkit.cli.app import app
 from pplkit.errors import PplkitError
-from pplkit.label.labeller import LabelConfig, ModelOracle, build_labels
+from pplkit.label import LabelConfig, ModelOracle, build_labels
 from pplkit.label.preferences import sigmoid
 from pplkit.record.policies import make_policy
 from pplkit.storage.labels import read_labels
@@ -98,9 +98,9 @@ def test_teacher_matches_build_labels_inside_longer_episodes(model):
     rollouts = synthetic_rollouts(lengths=(30, 24, 20), episode_policy=(0, 1, 0), policies=default_policies()[:2], seed=6)
     config = LabelConfig(scores=("advantage", "reward"), segments=10, segment_length=L, pairing="dense", value_samples=8,
                          myopic_gamma=0.9, mistake_rate=0.1, tie_threshold=0.02, seed=4)
-    unskipped = build_labels(rollouts, ModelOracle(model), config)
+    unskipped = build_labels(config, rollouts, ModelOracle(model))
     config = dataclasses.replace(config, skip_threshold=float(np.median(unskipped.scores["advantage"])))
-    lb = build_labels(rollouts, ModelOracle(model), config)
+    lb = build_labels(config, rollouts, ModelOracle(model))
     cand = np.triu_indices(10, k=1)
     pairs = pairs_of(rollouts, lb.segment_step_index, lb.segment_policy, lb.segment_episode, cand[0], cand[1], L)
     got = Teacher(config, ModelOracle(model)).label(dataclasses.replace(pairs, terminated=None), seed=4)
@@ -112,6 +112,38 @@ def test_teacher_matches_build_labels_inside_longer_episodes(model):
     np.testing.assert_allclose(got.scores["advantage-myopic"][got.keep, 1], lb.scores["advantage-myopic"][lb.pair_b],
                                rtol=1e-6, atol=1e-7)
     assert np.isnan(got.label[~got.keep]).all() and np.isnan(got.flip_probability[~got.keep]).all()
+
+
+def test_a_segment_that_ends_its_episode_agrees_only_where_the_tail_reads_the_same_steps(model):
+    # docs/TEACHER.md, "What a segment alone cannot tell": offline the bootstrap tail averages the
+    # episode's last min(W, T) steps, the teacher the segment's last min(W, L). Truncated 20-step
+    # episodes, segments of L = 8 ending them: W = 4 ≤ L reads the same steps (equal to rounding),
+    # W = 16 > L reads 8 steps before the segment offline (different), and the zero tail reads none.
+    from pplkit.label.scores import compute_scores
+    from pplkit.label.segments import Segments
+
+    rollouts = synthetic_rollouts(lengths=(20, 20, 20, 5), episode_policy=(0, 1, 0, 0), policies=default_policies()[:2],
+                                  seed=8)
+    episodes = np.array([0, 1, 2], np.int32)
+    assert not rollouts.episode_terminated[episodes].any()
+    start = (rollouts.episode_length[episodes] - L).astype(np.int32)
+    step_index = rollouts.episode_offset[episodes] + start
+    policy = rollouts.episode_policy[episodes].astype(np.int32)
+    segments = Segments(np.concatenate([episodes, episodes[:1]]), np.concatenate([start, start[:1]]),
+                        np.concatenate([step_index, step_index[:1]]).astype(np.int64), np.concatenate([policy, policy[:1]]), L)
+    pairs = pairs_of(rollouts, segments.step_index, segments.policy, segments.episode, np.array([0, 2]), np.array([1, 3]), L)
+    oracle = ModelOracle(model)
+    base = LabelConfig(scores=("policy-regret",), value_samples=4, seed=2)
+    differ = {}
+    for name, config in (("W=4", dataclasses.replace(base, tail_window=4)), ("W=16", dataclasses.replace(base, tail_window=16)),
+                         ("zero", dataclasses.replace(base, truncation_tail="zero"))):
+        offline, _ = compute_scores(["policy-regret"], rollouts, segments, model=model, alpha=oracle.alpha,
+                                    config=config.critic_config())
+        online = Teacher(config, oracle).label(pairs, seed=2).scores["policy-regret"].reshape(-1)
+        want = offline["policy-regret"].values[[0, 1, 2, 3]]
+        differ[name] = np.abs(online - want) / np.abs(want)
+    assert differ["W=4"].max() < 1e-6 and differ["zero"].max() < 1e-6
+    assert (differ["W=16"] > 1e-3).all(), differ["W=16"]
 
 
 # --- the noise knobs, through the teacher (reward scores, no oracle: values by hand) ---

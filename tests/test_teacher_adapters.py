@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from pplkit.errors import PplkitError
-from pplkit.label.labeller import LabelConfig, ModelOracle
+from pplkit.label import LabelConfig, ModelOracle
 from pplkit.label.preferences import sigmoid
 from pplkit.record.policies import make_policy
 from pplkit.teacher import Teacher

@@ -39,7 +39,6 @@ from pplkit.audit import stats
 from pplkit.audit.config import AuditConfig
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor, LocalExecutor, ProcessExecutor, Unit
-from pplkit.label.labeller import oracle_inputs
 from pplkit.label.monte_carlo import (
     STREAM_PAIRS,
     UNIT_EXPECTED,
@@ -51,6 +50,7 @@ from pplkit.label.monte_carlo import (
     state_values,
     value_jobs,
 )
+from pplkit.label.oracle_input import oracle_inputs
 from pplkit.storage.atomic import check_output_folder, replace_via_temp
 from pplkit.storage.paths import refuse_overlap
 from pplkit.storage.views import gather

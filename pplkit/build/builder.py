@@ -361,7 +361,7 @@ def _build_locked(recipe: Recipe, out: Path, *, only: str | None, force: bool, n
         for warning in off_target(zoo, [oracle_key]) if needs_oracle else []:  # the labeller, not only the behaviours
             say(f"warning: labels from {warning}")
         say(f"label: {', '.join(config.score_names)} with {oracle.id if oracle else 'no oracle'} → {labels_path}")
-        label_rollouts(rollouts_path, oracle, labels_path, config, progress=progress("label") if progress else None,
+        label_rollouts(config, rollouts_path, oracle, labels_path, progress=progress("label") if progress else None,
                        command=f"pplkit build {recipe.path} (label)", executor=executor)
 
     labels_sum = stages.run("label", _key("label", {**config.to_dict(), "oracle": oracle_key if needs_oracle else None},

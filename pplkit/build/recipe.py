@@ -151,7 +151,7 @@ class Recipe:
 
     def label_config(self) -> Any:
         """The ``LabelConfig`` of the label stage."""
-        from pplkit.label.labeller import LabelConfig
+        from pplkit.label.config import LabelConfig
 
         options = {k: v for k, v in self.label.items() if k != "oracle"}
         options.setdefault("seed", self.seed)
@@ -303,8 +303,7 @@ def check_recipe(recipe: Recipe) -> None:
         from pplkit.oracle.train import validate_config
 
         validate_config(recipe.train_config())
-    label = recipe.label_config()
-    label.check()
+    label = recipe.label_config()  # checked when built
     # cross-stage: a segment must fit in an episode, whose length is known before recording
     desc = describe_env(recipe.env, max_episode_steps=recipe.record.get("max_episode_steps"))
     horizon = desc.max_episode_steps or _default_horizon(recipe.env)

@@ -247,13 +247,13 @@ def score_segments(human: Any, names: Sequence[str], oracle: Any, rollouts: Path
     seed of the sampled actions, N = ``value_samples``): the same seed and N give the numbers
     ``pplkit label`` computes for these segments. ``oracle`` is needed for critic models.
     """
-    from pplkit.label.labeller import LabelConfig, require_oracle
+    from pplkit.label.config import LabelConfig
+    from pplkit.label.oracle_input import require_oracle
     from pplkit.label.scores import compute_scores
     from pplkit.label.segments import Segments
     from pplkit.storage.rollouts import read_rollouts
 
     config = LabelConfig(scores=tuple(names), gamma=gamma, seed=seed, value_samples=value_samples)
-    config.check()
     require_oracle(config, oracle, "pass --oracle ZOO_DIR_OR_ZIP (the oracle of the rollouts' task), or --with LABELS.h5")
     segments = Segments(np.asarray(human.segment_episode, np.int32), np.asarray(human.segment_start, np.int32),
                         np.asarray(human.segment_step_index, np.int64), np.asarray(human.segment_policy, np.int32),

@@ -2,25 +2,34 @@
 
 * Entry point: :func:`pplkit.label.labeller.label_rollouts` (``pplkit label``); without files,
   :func:`~pplkit.label.labeller.build_labels`.
-* Config: :class:`pplkit.label.labeller.LabelConfig` (every option of ``pplkit label``).
+* Config: :class:`pplkit.label.config.LabelConfig` (every option of ``pplkit label``), checked once, when built.
+* Oracle: what ``pplkit label --oracle`` loads (:func:`pplkit.oracle.load.load_oracle`), or
+  :class:`pplkit.label.ModelOracle` around an in-memory SB3 SAC.
 * Output: a labels file (schema v1, ``kind = "labels"``), returned and read back as
   :class:`pplkit.storage.labels.Labels`.
 
-Modules: :mod:`~pplkit.label.labeller` (the stage: checks, seeds, provenance),
-:mod:`~pplkit.label.segments` (windows inside episodes and pairings),
+Modules, in the order the stage runs them: :mod:`~pplkit.label.config` (the options and their
+rules), :mod:`~pplkit.label.oracle_input` (the oracle: loaded, checked against the rollouts),
+:mod:`~pplkit.label.labeller` (the stage, read → segments → scores → pairs → labels → write:
+seeds, provenance), :mod:`~pplkit.label.segments` (windows inside episodes and pairings),
+:mod:`~pplkit.label.policy_labels` (PPL's policy labels of the segments),
 :mod:`~pplkit.label.scores` (the score models: segment scores from per-step quantities),
+:mod:`~pplkit.label.critic_pass` (the per-step passes over a run's steps, here or as executor units),
 :mod:`~pplkit.label.critic` (the oracle's Q, V, V_soft and KL at recorded steps),
-:mod:`~pplkit.label.critic_pass` (those passes over a run's steps, here or as executor units),
+:mod:`~pplkit.label.step_noise` (seeded draws keyed by step, so batching changes no number),
+:mod:`~pplkit.label.discounting` (discounted sums within episodes, in O(T)),
+:mod:`~pplkit.label.truncation` (the KL tail of policy-regret after a time-limited episode's end),
 :mod:`~pplkit.label.monte_carlo` (oracle rollouts from restored simulator states: mc-advantage's values,
 and ``pplkit audit``'s ground truth),
-:mod:`~pplkit.label.discounting` (discounted sums within episodes, in O(T)),
-:mod:`~pplkit.label.step_noise` (seeded draws keyed by step, so batching changes no number),
-:mod:`~pplkit.label.truncation` (the KL tail of policy-regret after a time-limited episode's end),
-:mod:`~pplkit.label.preferences` (label models, teacher corruptions, policy labels),
+:mod:`~pplkit.label.preferences` (label models and B-Pref's corruptions: scores → labels),
+:mod:`~pplkit.label.ranked_lists` (LiRE's ranked lists),
+:mod:`~pplkit.label.kl_bound` (what the KL's log-std floor changed),
 :mod:`~pplkit.label.analysis` (label balance, score agreement, plots of a labels file).
 The maths is written down in docs/LABELS.md.
 """
 
-from pplkit.label.labeller import LabelConfig, build_labels, label_rollouts
+from pplkit.label.config import LabelConfig
+from pplkit.label.labeller import build_labels, label_rollouts
+from pplkit.label.oracle_input import ModelOracle
 
-__all__ = ["LabelConfig", "build_labels", "label_rollouts"]
+__all__ = ["LabelConfig", "ModelOracle", "build_labels", "label_rollouts"]

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from pplkit.options import option
+from pplkit.options import CheckedConfig, option
 from pplkit.storage.atomic import atomic_output, check_output_folder
 from pplkit.storage.labels import Labels
 
@@ -233,8 +233,8 @@ MAX_BINS = 10_000  # a histogram panel is a few hundred pixels wide: more bins d
 
 
 @dataclasses.dataclass(frozen=True)
-class PlotConfig:
-    """The numbers of ``pplkit plot``, with their ranges (the command line's option schema)."""
+class PlotConfig(CheckedConfig):
+    """The numbers of ``pplkit plot``, with their ranges (the command line's option schema); checked when built."""
 
     bins: int = option(40, positive=True, high=MAX_BINS, hint="pass e.g. --bins 40", help="Histogram bins.")
     pair: tuple[int, ...] | None = option(

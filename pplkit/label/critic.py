@@ -24,7 +24,6 @@ All of it happens in the policy's [−1, 1] action units (SB3's convention).
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 from typing import Any
 
@@ -42,20 +41,22 @@ from pplkit.distributions import (
 )
 from pplkit.errors import PplkitError
 from pplkit.label.step_noise import NOISE_PAGE_STEPS, STREAM_KL, STREAM_VALUE_ACTIONS, StepNoise
-from pplkit.label.truncation import DEFAULT_TAIL
+from pplkit.label.truncation import DEFAULT_TAIL, TAIL_METHODS, check_tail
+from pplkit.options import CheckedConfig, option
+from pplkit.sizes import check_memory
 
 Q_REDUCTIONS = ("mean", "min")
 ProgressFn = Callable[[int, int], None]
 
-def check_gamma(gamma: float) -> None:
-    """Raise :class:`PplkitError` unless the discount γ lies in (0, 1]."""
-    if not (math.isfinite(gamma) and 0.0 < gamma <= 1.0):
-        raise PplkitError(f"--gamma {gamma} is outside (0, 1]", "pass a discount such as 0.99")
+
+# SB3's actor clamps its log-std to [LOG_STD_MIN, LOG_STD_MAX] = [−20, 2]: a floor at or below
+# −20 changes no SB3 policy, one above 2 would replace every log-std.
+KL_LOG_STD_RANGE = (-20.0, 2.0)
 
 
 @dataclasses.dataclass(frozen=True)
-class CriticConfig:
-    """Settings of the per-step critic pass.
+class CriticConfig(CheckedConfig):
+    """Settings of the per-step critic pass, checked when built (:class:`pplkit.options.CheckedConfig`).
 
     Attributes:
         gamma: discount γ in (0, 1].
@@ -69,50 +70,40 @@ class CriticConfig:
         tail_window: W of ``bootstrap`` in steps; ``None`` = round(1/(1 − γ)).
         kl_log_std_min: floor on the log-std of π* and β inside KL(β ‖ π*) only (``None``: no
             floor; docs/LABELS.md, "Bounding the log-std in the KL").
+
+    ``bootstrap`` at γ = 1 is refused where policy-regret is scored (its tail would be
+    infinite): by :class:`pplkit.label.config.LabelConfig`, which knows the score models.
     """
 
-    gamma: float = 0.99
-    value_samples: int = 64
-    q_reduce: str = "mean"
-    kl_samples: int = 64
-    batch_size: int = 65536
-    seed: int = 0
-    truncation_tail: str = DEFAULT_TAIL
-    tail_window: int | None = None
-    kl_log_std_min: float | None = None
+    gamma: float = option(0.99, low=0, low_open=True, high=1, hint="pass a discount such as 0.99", help="Discount γ.")
+    value_samples: int = option(64, low=2, hint="V needs N ≥ 2 sampled actions (its standard error needs two); CPL uses 64",
+                                help="N actions per state for V.")
+    q_reduce: str = option("mean", choices=Q_REDUCTIONS, help="Twin critics: mean or min.")
+    kl_samples: int = option(64, positive=True, hint="pass a positive number of samples", help="M samples of the KL.")
+    batch_size: int = option(65536, positive=True, hint="pass e.g. 65536 (state, action) pairs",
+                             help="(state, action) pairs per forward pass.")
+    seed: int = option(0, seed=True, help="Seed of the action draws.")
+    truncation_tail: str = option(DEFAULT_TAIL, choices=TAIL_METHODS, help="policy-regret's KL after a time limit.")
+    tail_window: int | None = option(None, positive=True, hint="pass a number of steps, e.g. 100, or leave it out",
+                                     help="Steps the bootstrap tail averages.")
+    kl_log_std_min: float | None = option(None, low=KL_LOG_STD_RANGE[0], high=KL_LOG_STD_RANGE[1],
+                                          hint="pass a log-std such as -5 (CPL's actor bound), or none for no floor",
+                                          help="Floor on the log-std inside the KL.")
 
-    def check(self) -> None:
-        """Raise :class:`PplkitError` for a setting out of range."""
-        check_gamma(self.gamma)
-        if self.value_samples < 2:
-            raise PplkitError(
-                f"--value-samples {self.value_samples} is below 2",
-                "V needs N ≥ 2 sampled actions (its standard error needs two); CPL uses 64",
-            )
-        if self.q_reduce not in Q_REDUCTIONS:
-            raise PplkitError(f"unknown --q-reduce {self.q_reduce!r}", f"use one of {', '.join(Q_REDUCTIONS)}")
-        if self.kl_samples < 1:
-            raise PplkitError(f"kl_samples {self.kl_samples} is below 1", "pass a positive number of samples")
-        if self.batch_size < 1:
-            raise PplkitError(f"--batch-size {self.batch_size} is below 1", "pass e.g. 65536 (state, action) pairs")
-        if self.seed < 0:
-            raise PplkitError(f"--seed {self.seed} is negative", "pass a seed ≥ 0")
-        check_kl_log_std_min(self.kl_log_std_min)
+    def check_rules(self) -> None:
+        """A tail window only with the ``bootstrap`` tail."""
+        check_tail(self.truncation_tail, self.tail_window, self.gamma, used=False)
 
 
-# SB3's actor clamps its log-std to [LOG_STD_MIN, LOG_STD_MAX] = [−20, 2]: a floor at or below
-# −20 changes no SB3 policy, one above 2 would replace every log-std.
-KL_LOG_STD_RANGE = (-20.0, 2.0)
+def check_critic_memory(critic: CriticConfig, obs_dim: int = 1, act_dim: int = 1, hidden: tuple[int, ...] = ()) -> None:
+    """Refuse a critic pass whose batches would not fit in the memory available now (before any allocation).
 
-
-def check_kl_log_std_min(bound: float | None) -> None:
-    """Raise :class:`PplkitError` unless ``bound`` is ``None`` or a number in [−20, 2]."""
-    if bound is None:
-        return
-    lo, hi = KL_LOG_STD_RANGE
-    if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not math.isfinite(bound) or not lo <= bound <= hi:
-        raise PplkitError(f"--kl-log-std-min {bound!r} is outside [{lo:g}, {hi:g}]",
-                          "pass a log-std such as -5 (CPL's actor bound), or none for no floor")
+    The defaults (1-dim spaces, no hidden layer) give a lower bound that needs no oracle
+    (:func:`critic_pass_bytes`); with the oracle's sizes it is the pass's own estimate.
+    """
+    check_memory(f"the critic pass with --value-samples {critic.value_samples}, kl_samples {critic.kl_samples} and "
+                 f"--batch-size {critic.batch_size}", critic_pass_bytes(critic, obs_dim, act_dim, hidden),
+                 "pass a smaller --value-samples (CPL uses 64) or --batch-size")
 
 
 @dataclasses.dataclass

@@ -22,7 +22,7 @@ import numpy as np
 
 from pplkit.errors import PplkitError
 from pplkit.label.critic import KL_LOG_STD_RANGE, PassStats
-from pplkit.label.preferences import PairLabels, TeacherConfig, label_pairs
+from pplkit.label.preferences import LabelModelConfig, PairLabels, label_pairs
 from pplkit.label.scores import SegmentScores
 
 # CPL's actor bounds its log-std to [−5, 2] (SB3's to [−20, 2]): the default floor.
@@ -57,7 +57,7 @@ def describe(bound: float | None, used: bool) -> dict[str, Any]:
 
 def bound_report(
     bound: float | None, results: dict[str, SegmentScores], label_score: str, pair_a: np.ndarray, pair_b: np.ndarray,
-    labelled: PairLabels, teacher: TeacherConfig, rng: np.random.Generator, stats: PassStats,
+    labelled: PairLabels, teacher: LabelModelConfig, rng: np.random.Generator, stats: PassStats,
     myopic_weights: Any = None,
 ) -> dict[str, Any]:
     """``describe`` plus the counts of what the floor changed, against the KL without it.

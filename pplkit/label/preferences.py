@@ -1,4 +1,4 @@
-"""Label models: from the two scores of a pair to P(a ≻ b) and a label; and policy labels.
+"""Label models: from the two scores of a pair to P(a ≻ b) and a label (B-Pref's scripted teacher).
 
 pplkit's convention: ``label = 1`` means segment a is preferred, ``0`` b, ``0.5`` a tie;
 ``probability`` is P(a ≻ b) under the label model, corruptions included. With
@@ -32,13 +32,9 @@ applied in B-Pref's order:
 Thresholds are absolute, in score units (B-Pref sets them as a fraction of the mean segment
 return; pass that product). Skip and tie are computed before myopic weighting, as in B-Pref.
 
-Policy labels (PPL) per segment: ``true`` — the recorded policy row, per-step log-probs and
-distribution parameters; ``pseudo`` — PPL-deterministic: every logged action treated as
-coming from a deterministic policy, log-prob 0 and parameters NaN; ``noisy`` — the true labels
-with seeded N(0, σ²) noise added to the log-probs. The noise is a property of the recorded
-step, drawn once per step: step row t gets σ ε_t with ε_t from :class:`pplkit.label.step_noise.StepNoise`
-(stream :data:`STREAM_POLICY_LABEL_NOISE`, pages of steps seeded ``[seed, 6, page]``), so two
-overlapping segments that share a step carry the same noisy log-prob there.
+The settings are one :class:`LabelModelConfig` (checked when built); :func:`label_pairs`
+applies them, :func:`flip_probability` says how likely a label is to flip under the scores'
+Monte-Carlo noise. Policy labels are :mod:`pplkit.label.policy_labels`.
 """
 
 from __future__ import annotations
@@ -51,14 +47,9 @@ import numpy as np
 import torch
 
 from pplkit.errors import PplkitError
-from pplkit.label.segments import Segments
-from pplkit.label.step_noise import StepNoise
-from pplkit.storage.labels import POLICY_LABEL_MODES, PolicyLabels
-from pplkit.storage.views import gather
+from pplkit.options import CheckedConfig, option
 
 LABEL_MODELS = ("deterministic", "bradley-terry")
-# Random-stream id of the policy-label noise under the user's seed (SeedSequence([seed, 6, page])).
-STREAM_POLICY_LABEL_NOISE = 6
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -69,8 +60,13 @@ def sigmoid(x: np.ndarray) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True)
-class TeacherConfig:
-    """A label model and its B-Pref corruptions.
+class LabelModelConfig(CheckedConfig):
+    """A label model and its B-Pref corruptions: what turns a pair's two scores into a label.
+
+    (B-Pref calls this its scripted *teacher*; pplkit's :mod:`pplkit.teacher` is the online
+    teacher, configured by the whole :class:`pplkit.label.config.LabelConfig`.) Checked
+    when built (:class:`pplkit.options.CheckedConfig`): the ranges below, then at most one
+    Bradley-Terry setting, and only with ``bradley-terry``.
 
     Attributes:
         model: ``deterministic`` or ``bradley-terry``.
@@ -84,41 +80,28 @@ class TeacherConfig:
         myopic_gamma: γ_m in (0, 1]; ``None`` = off.
     """
 
-    model: str = "deterministic"
-    temperature: float | None = None
-    beta: float | None = None
-    bt_flip_rate: float | None = None
-    tie_threshold: float = 0.0
-    mistake_rate: float = 0.0
-    skip_threshold: float | None = None
-    myopic_gamma: float | None = None
+    model: str = option("deterministic", choices=LABEL_MODELS, help="Label model: deterministic or bradley-terry.")
+    temperature: float | None = option(None, positive=True, hint="pass τ > 0 in score units, e.g. 1.0 (P = sigmoid(ΔS/τ))",
+                                       help="τ of Bradley-Terry.")
+    beta: float | None = option(None, positive=True, hint="pass β > 0, e.g. 1.0 (P = sigmoid(β ΔS))",
+                                help="B-Pref's rationality β.")
+    bt_flip_rate: float | None = option(None, low=0, low_open=True, high=0.5, high_open=True,
+                                        hint="pass the mean probability that a label goes against its scores, e.g. 0.1",
+                                        help="Scale-free Bradley-Terry: the mean flip probability q.")
+    tie_threshold: float = option(0.0, low=0, hint="pass 0 for exact ties only", help="|ΔS| ≤ this → tie.")
+    mistake_rate: float = option(0.0, low=0, high=1, hint="pass a probability such as 0.1", help="B-Pref ε.")
+    skip_threshold: float | None = option(None, hint="pass a score value, or leave it out", help="B-Pref skip threshold.")
+    myopic_gamma: float | None = option(None, low=0, low_open=True, high=1, hint="pass e.g. 0.9, or leave it out",
+                                        help="B-Pref myopic γ_m.")
 
-    def check(self) -> None:
-        """Raise :class:`PplkitError` for a setting out of range."""
-        if self.model not in LABEL_MODELS:
-            raise PplkitError(f"unknown label model {self.model!r}", f"use one of {', '.join(LABEL_MODELS)}")
+    def check_rules(self) -> None:
+        """At most one Bradley-Terry setting, and only with ``model = bradley-terry``."""
         given = [f"--{n.replace('_', '-')}" for n in ("temperature", "beta", "bt_flip_rate") if getattr(self, n) is not None]
         if len(given) > 1:
             raise PplkitError(f"{' and '.join(given)} both set the Bradley-Terry temperature", "give one of them")
         if given and self.model != "bradley-terry":
             raise PplkitError(f"{given[0]} only applies to --label bradley-terry (the label model is {self.model})",
                               f"add --label bradley-terry, or drop {given[0]}")
-        if self.temperature is not None and not (math.isfinite(self.temperature) and self.temperature > 0):
-            raise PplkitError(f"--temperature {self.temperature} must be a positive number",
-                              "pass τ > 0 in score units, e.g. 1.0 (P = sigmoid(ΔS/τ))")
-        if self.beta is not None and not (math.isfinite(self.beta) and self.beta > 0):
-            raise PplkitError(f"--beta {self.beta} must be a positive number", "pass β > 0, e.g. 1.0 (P = sigmoid(β ΔS))")
-        if self.bt_flip_rate is not None and not (0.0 < self.bt_flip_rate < 0.5):
-            raise PplkitError(f"--bt-flip-rate {self.bt_flip_rate} is outside (0, 0.5)",
-                              "pass the mean probability that a label goes against its scores, e.g. 0.1")
-        if not (math.isfinite(self.tie_threshold) and self.tie_threshold >= 0):
-            raise PplkitError(f"--tie-threshold {self.tie_threshold} must be ≥ 0", "pass 0 for exact ties only")
-        if not (0.0 <= self.mistake_rate <= 1.0):
-            raise PplkitError(f"--mistake-rate {self.mistake_rate} is outside [0, 1]", "pass a probability such as 0.1")
-        if self.skip_threshold is not None and not math.isfinite(self.skip_threshold):
-            raise PplkitError(f"--skip-threshold {self.skip_threshold} is not finite", "pass a score value, or leave it out")
-        if self.myopic_gamma is not None and not (0.0 < self.myopic_gamma <= 1.0):
-            raise PplkitError(f"--myopic-gamma {self.myopic_gamma} is outside (0, 1]", "pass e.g. 0.9, or leave it out")
 
     @property
     def bt_parameter(self) -> tuple[str, float] | None:
@@ -197,7 +180,7 @@ class PairLabels:
 
 
 def label_pairs(
-    score_a: np.ndarray, score_b: np.ndarray, teacher: TeacherConfig, rng: np.random.Generator,
+    score_a: np.ndarray, score_b: np.ndarray, teacher: LabelModelConfig, rng: np.random.Generator,
     teacher_a: np.ndarray | None = None, teacher_b: np.ndarray | None = None,
 ) -> PairLabels:
     """Label pairs from their scores (B-Pref's order: skip, rule on the myopic scores, mistakes, ties).
@@ -207,7 +190,6 @@ def label_pairs(
     uniform for the Bernoulli sample and one for the mistake, so a pair's labels do not
     depend on which other pairs were skipped.
     """
-    teacher.check()
     score_a = np.asarray(score_a, dtype=np.float64)
     score_b = np.asarray(score_b, dtype=np.float64)
     teacher_a = score_a if teacher_a is None else np.asarray(teacher_a, dtype=np.float64)
@@ -252,76 +234,3 @@ def flip_probability(delta: np.ndarray, variance: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         z = np.where(sd > 0, -np.abs(delta) / np.where(sd > 0, sd, 1.0), -np.inf)
     return torch.special.ndtr(torch.from_numpy(z)).numpy()
-
-
-def policy_label_noise(seed: int, rows: np.ndarray) -> np.ndarray:
-    """ε_t ~ N(0, 1) of the recorded step rows ``rows`` (any shape), float64 of that shape.
-
-    A pure function of (seed, step row): the same step gets the same ε in every segment and
-    whatever else is drawn (:class:`pplkit.label.step_noise.StepNoise`, stream 6).
-    """
-    rows = np.asarray(rows, dtype=np.int64)
-    if rows.size == 0:
-        return np.zeros(rows.shape, dtype=np.float64)
-    steps, inverse = np.unique(rows, return_inverse=True)
-    eps = StepNoise(seed, STREAM_POLICY_LABEL_NOISE, 1, 1).draw(steps)[:, 0, 0].numpy().astype(np.float64)
-    return eps[inverse.reshape(rows.shape)]
-
-
-def make_policy_labels(
-    rollouts: Any, segments: Segments, mode: str, noise_sigma: float | None = None, seed: int | None = None,
-    noise_keys: np.ndarray | None = None,
-) -> PolicyLabels:
-    """Per-segment policy labels: policy row, log-probs (K, L) and distribution params (K, L, A).
-
-    ``true``/``noisy`` need recorded log-probs (not NaN) at every step of every segment;
-    ``noisy`` adds σ ε_t per recorded step t, ε from :func:`policy_label_noise` under ``seed``
-    (drawn for step ``noise_keys[t]`` when given, as :class:`pplkit.label.step_noise.StepNoise`).
-    """
-    if mode not in POLICY_LABEL_MODES:
-        raise PplkitError(f"unknown --policy-labels mode {mode!r}", f"use one of {', '.join(POLICY_LABEL_MODES)}")
-    if mode == "noisy":
-        if noise_sigma is None or not (math.isfinite(noise_sigma) and noise_sigma > 0):
-            raise PplkitError(
-                f"--policy-labels noisy needs --policy-label-noise σ > 0 (got {noise_sigma})",
-                "pass e.g. --policy-label-noise 0.1 (PPL uses 0.1 and 0.3)",
-            )
-        if seed is None:
-            raise ValueError("noisy policy labels need a seed")
-    elif noise_sigma is not None:
-        raise PplkitError(
-            f"--policy-label-noise only applies to --policy-labels noisy (mode is {mode})",
-            "drop --policy-label-noise, or use --policy-labels noisy",
-        )
-    rows = segments.step_rows()  # (K, L)
-    K, L = rows.shape
-    act_dim = rollouts.actions.shape[1]
-    policy = segments.policy.astype(np.int32)
-    if mode == "pseudo":
-        nan = np.full((K, L, act_dim), np.nan, dtype=np.float32)
-        return PolicyLabels(
-            policy=policy,
-            log_prob=np.zeros((K, L), dtype=np.float32),
-            dist_mean=nan,
-            dist_log_std=nan.copy(),
-            mode="pseudo",
-        )
-    log_prob = gather(rollouts.log_prob, rows, np.float32)
-    missing = ~np.isfinite(log_prob).all(axis=1)
-    if missing.any():
-        bad = sorted({rollouts.policies[int(p)].id for p in policy[missing]})
-        kinds = sorted({rollouts.policies[int(p)].kind for p in policy[missing]})
-        raise PplkitError(
-            f"--policy-labels {mode} needs recorded log-probs, but {int(missing.sum())} segment(s) of policy "
-            f"{', '.join(map(repr, bad))} ({'/'.join(kinds)}) have none (NaN)",
-            "use --policy-labels pseudo for data without log-probs, or leave those policies out with --policy-shares",
-        )
-    dist_mean = gather(rollouts.dist_mean, rows, np.float32)  # only the segments' rows of an on-disk array
-    dist_log_std = gather(rollouts.dist_log_std, rows, np.float32)
-    if mode == "true":
-        return PolicyLabels(policy=policy, log_prob=log_prob, dist_mean=dist_mean, dist_log_std=dist_log_std, mode="true")
-    assert seed is not None and noise_sigma is not None
-    keyed = rows if noise_keys is None else np.asarray(noise_keys, dtype=np.int64)[rows]
-    noisy = (log_prob.astype(np.float64) + noise_sigma * policy_label_noise(seed, keyed)).astype(np.float32)
-    return PolicyLabels(policy=policy, log_prob=noisy, dist_mean=dist_mean, dist_log_std=dist_log_std, mode="noisy",
-                        noise_sigma=float(noise_sigma), seed=seed)

@@ -27,7 +27,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from pplkit.errors import PplkitError
-from pplkit.label.preferences import TeacherConfig, sigmoid, solve_temperature
+from pplkit.label.preferences import LabelModelConfig, sigmoid, solve_temperature
 
 Compare = Callable[[int, int], float]
 # Random-stream id of the scripted list comparisons and pair orientation (SeedSequence([seed, 8, list])).
@@ -119,7 +119,7 @@ def pair_total(parts: Sequence[np.ndarray]) -> int:
     return int(sum(len(p) * (len(p) - 1) // 2 for p in parts))
 
 
-def scripted_lists(scores: np.ndarray, teacher_scores: np.ndarray, n_lists: int, teacher: TeacherConfig, seed: int,
+def scripted_lists(scores: np.ndarray, teacher_scores: np.ndarray, n_lists: int, teacher: LabelModelConfig, seed: int,
                    max_pairs: int) -> RankedLists:
     """``n_lists`` lists of the K segments of ``scores (K,)``, each built by binary insertion.
 
@@ -131,7 +131,6 @@ def scripted_lists(scores: np.ndarray, teacher_scores: np.ndarray, n_lists: int,
     consecutive segment pairs (0, 1), (2, 3), … of each list. Refuses ``--skip-threshold``
     (a list has no skipped queries) and more than ``max_pairs`` implied pairs.
     """
-    teacher.check()
     if teacher.skip_threshold is not None:
         raise PplkitError("--skip-threshold does not apply to --ranked-lists (every segment is placed in a list)",
                           "drop --skip-threshold")
@@ -207,7 +206,7 @@ def expected_comparisons(n: int) -> float:
 
 
 
-def list_labels(lists: RankedLists, scores: np.ndarray, teacher_scores: np.ndarray, teacher: TeacherConfig,
+def list_labels(lists: RankedLists, scores: np.ndarray, teacher_scores: np.ndarray, teacher: LabelModelConfig,
                 seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``a``, ``b``, ``probability (M,) float64`` and ``label (M,) float32`` of the pairs the lists imply.
 

@@ -91,7 +91,6 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-import math
 from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -103,7 +102,7 @@ from pplkit.label.critic import CriticConfig, PassStats, ProgressFn, StepEstimat
 from pplkit.label.critic_pass import estimate_steps
 from pplkit.label.discounting import EpisodeLayout, WindowWeights, future_kl, tail_kl, window_sums
 from pplkit.label.segments import Segments, covered_steps
-from pplkit.label.truncation import DEFAULT_TAIL, check_tail, tail_rows, tail_values, window_of
+from pplkit.label.truncation import DEFAULT_TAIL, tail_rows, tail_values, window_of
 
 if TYPE_CHECKING:
     from pplkit.label.monte_carlo import MonteCarloConfig, MonteCarloValues
@@ -529,7 +528,10 @@ def compute_scores(
     (default: K = 8, H = 400, ``config.seed``, N = ``config.value_samples`` for the
     bootstrap); ``mc_progress(env_steps_done, env_steps_total)`` follows it (default:
     ``progress``). Every refusal (no simulator states, an actor not runnable in numpy, too
-    many env steps) comes before the critic pass.
+    many env steps, an oracle of other spaces, a behaviour policy without a density for
+    policy-regret) comes before the critic pass. ``config`` was checked when built
+    (:class:`CriticConfig`); policy-regret's ``bootstrap`` tail needs γ < 1, which
+    :class:`pplkit.label.config.LabelConfig` refuses otherwise (here γ = 1 raises ``ValueError``).
     """
     models = [SCORE_MODELS[n]() for n in names]
     layout = EpisodeLayout(np.asarray(rollouts.episode_offset, np.int64), np.asarray(rollouts.episode_length, np.int64))
@@ -542,10 +544,8 @@ def compute_scores(
         if model is None:
             needing = [m.name for m in models if m.uses_critic]
             raise PplkitError(f"score model(s) {', '.join(needing)} need an oracle", "pass --oracle ZOO_DIR_OR_ZIP, or use --score reward")
-        config.check()
         check_oracle_spaces(model, rollouts)
         if any(isinstance(m, PolicyRegretScore) for m in models):
-            check_tail(config.truncation_tail, config.tail_window, config.gamma)
             check_densities(rollouts, segments)
         plan = None
         if any(m.uses_rollouts for m in models):
@@ -574,8 +574,6 @@ def compute_scores(
                                    progress=mc_progress if mc_progress is not None else progress)
             stats.mc_states, stats.mc_env_steps = len(plan.states.keys), mc_values.env_steps
             stats.mc_seconds = mc_values.seconds
-    elif not (math.isfinite(config.gamma) and 0.0 < config.gamma <= 1.0):
-        raise PplkitError(f"--gamma {config.gamma} is outside (0, 1]", "pass a discount such as 0.99")
     ctx = ScoreContext(np.asarray(rollouts.rewards, dtype=np.float64), layout, segments, config.gamma, estimates, float(alpha),
                        terminated, config.truncation_tail, config.tail_window, mc_values)
     results = {m.name: m.compute(ctx) for m in models}

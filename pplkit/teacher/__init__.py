@@ -2,7 +2,7 @@
 
 * Entry point: :meth:`pplkit.teacher.teacher.Teacher.label` (built by
   :func:`~pplkit.teacher.teacher.load_teacher` from a zoo, zoo.json or checkpoint zip).
-* Config: :class:`pplkit.label.labeller.LabelConfig`, the options of ``pplkit label`` itself.
+* Config: :class:`pplkit.label.config.LabelConfig`, the options of ``pplkit label`` itself.
 * Output: :class:`pplkit.teacher.teacher.TeacherAnswer` (labels, scores, standard errors and
   flip probabilities per pair), in memory; no file.
 

@@ -1,7 +1,7 @@
 """The online teacher: ``pplkit label``'s score and label models answering queries as they come.
 
 :class:`Teacher` holds an oracle (loaded like ``pplkit label --oracle``: :func:`load_teacher`)
-and a :class:`pplkit.label.labeller.LabelConfig` — the very options of ``pplkit label``: score
+and a :class:`pplkit.label.config.LabelConfig` — the very options of ``pplkit label``: score
 models, label model, Bradley-Terry temperature, ties, mistakes, skip, myopia, policy labels,
 critic settings. :meth:`Teacher.label` lays a query out as in-memory rollouts
 (:meth:`pplkit.teacher.queries.SegmentPairs.as_rollouts`) and runs
@@ -28,15 +28,10 @@ import numpy as np
 
 from pplkit.envs import EnvDescription
 from pplkit.errors import PplkitError
+from pplkit.label.config import LabelConfig
 from pplkit.label.critic import PassStats
-from pplkit.label.labeller import (
-    LabelConfig,
-    LabelledPairs,
-    OracleLike,
-    label_segments,
-    load_label_oracle,
-    require_oracle,
-)
+from pplkit.label.labeller import LabelledPairs, label_segments
+from pplkit.label.oracle_input import OracleLike, load_label_oracle, require_oracle
 from pplkit.storage.labels import PolicyLabels
 from pplkit.teacher.queries import SegmentPairs
 
@@ -107,9 +102,9 @@ class Teacher:
     """Answers preference queries with ``pplkit label``'s score and label models.
 
     Args:
-        config: the options of ``pplkit label`` (checked here; a bad one raises :class:`PplkitError`).
+        config: the options of ``pplkit label`` (checked when it was built).
         oracle: what ``pplkit label --oracle`` loads (:func:`pplkit.oracle.load.load_oracle`,
-            or :class:`pplkit.label.labeller.ModelOracle` around an in-memory SB3 SAC);
+            or :class:`pplkit.label.ModelOracle` around an in-memory SB3 SAC);
             ``None`` for ``--score reward`` alone.
         env: the environment the queries come from (``None``: the oracle's, if it knows it).
         observation_space / action_space: the query's spaces (``None``: the oracle's, else
@@ -118,7 +113,6 @@ class Teacher:
 
     def __init__(self, config: LabelConfig, oracle: OracleLike | None = None, *, env: EnvDescription | None = None,
                  observation_space: Any = None, action_space: Any = None) -> None:
-        config.check()
         self.config = config
         self.oracle = oracle if require_oracle(config, oracle, ORACLE_HINT) else None
         model = getattr(self.oracle, "model", None)
@@ -140,7 +134,7 @@ class Teacher:
             raise PplkitError(f"seed {seed} is negative", "pass a seed ≥ 0")
         config = dataclasses.replace(self.config, seed=seed)
         q = pairs.as_rollouts(self.observation_space, self.action_space, self.env)
-        done = label_segments(q.rollouts, q.segments, q.pair_a, q.pair_b, self.oracle, config, noise_keys=q.noise_keys)
+        done = label_segments(config, q.rollouts, q.segments, q.pair_a, q.pair_b, self.oracle, noise_keys=q.noise_keys)
         keep = done.labelled.keep
         side = lambda v: q.per_pair(np.asarray(v, dtype=np.float64))  # noqa: E731
         label_score = config.chosen_label_score
