@@ -385,7 +385,7 @@ def _label_stage(b: _Build) -> None:
         for warning in off_target(b.loaded_zoo, [oracle_key]) if needs_oracle else []:  # the labeller's too
             b.say(f"warning: labels from {warning}")
         b.say(f"label: {', '.join(config.score_names)} with {oracle.id if oracle else 'no oracle'} → {labels_path}")
-        label_rollouts(rollouts_path, oracle, labels_path, config, progress=b.bar("label"), command=b.command("label"),
+        label_rollouts(config, rollouts_path, oracle, labels_path, progress=b.bar("label"), command=b.command("label"),
                        executor=b.executor)
 
     key = _key("label", {**config.to_dict(), "oracle": oracle_key if needs_oracle else None},
