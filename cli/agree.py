@@ -12,9 +12,6 @@ from rich.console import Console
 from rich.table import Table
 
 from pplkit.errors import PplkitError
-from pplkit.human.agreement import agreement_report, write_report
-from pplkit.label.scores import parse_score_models
-from pplkit.storage.atomic import check_output_folder
 
 console = Console()
 
@@ -74,7 +71,8 @@ def agree(
         [], "--score", help="Score model(s) to compare (repeat or comma-separate); those the scores lack are computed "
                             "on the answered segments (critic models need --oracle). Default: every stored "
                             "model; with --oracle reward, advantage, advantage-td, policy-regret."),
-    oracle: str | None = typer.Option(None, "--oracle", help="Oracle (zoo folder or checkpoint zip) for computed scores."),
+    oracle: str | None = typer.Option(None, "--oracle", help="The judge (a zoo folder or checkpoint zip) whose critics "
+                                                           "compute the scores."),
     oracle_policy: str = typer.Option("oracle", "--oracle-policy", help="Zoo entry to use as the oracle."),
     rollouts: Path | None = typer.Option(
         None, "--rollouts", help="Rollouts file for computed scores (default: the one the human file names)."),
@@ -92,6 +90,10 @@ def agree(
 
     Example: pplkit agree human.h5 --score reward,advantage,policy-regret --oracle zoo/ --out agree/
     """
+    from pplkit.human.agreement import agreement_report, write_report  # torch: not imported by --help
+    from pplkit.label.scores import parse_score_models
+    from pplkit.storage.atomic import check_output_folder
+
     if out is not None:
         from pplkit.storage.paths import refuse_overlap
 

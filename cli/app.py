@@ -1,7 +1,9 @@
 """The ``pplkit`` Typer app: global options and the command groups of each stage.
 
 Each stage's commands live in their own module (``cli/inspect.py`` for ``info`` and
-``validate`` …) and only parse arguments, call :mod:`pplkit`, and print.
+``validate`` …) and only parse arguments, call :mod:`pplkit`, and print. The root group
+imports a command's module only when that command runs or shows its own ``--help``
+(:mod:`pplkit.cli.lazy`), so ``pplkit --help`` starts without numpy, torch or gymnasium.
 """
 
 from __future__ import annotations
@@ -9,22 +11,55 @@ from __future__ import annotations
 import typer
 
 from pplkit._version import __version__
-from pplkit.cli import agree as agree_cmds
-from pplkit.cli import annotate as annotate_cmds
-from pplkit.cli import audit as audit_cmds
-from pplkit.cli import build as build_cmds
-from pplkit.cli import export as export_cmds
-from pplkit.cli import import_labels as import_labels_cmds
-from pplkit.cli import inspect as inspect_cmds
-from pplkit.cli import label as label_cmds
-from pplkit.cli import oracle as oracle_cmds
-from pplkit.cli import oracle_show as oracle_show_cmds
-from pplkit.cli import record as record_cmds
-from pplkit.cli import render as render_cmds
-from pplkit.cli.errors import HELP_OPTION_NAMES, PplkitGroup
+from pplkit.cli.help import HELP_OPTION_NAMES
+from pplkit.cli.lazy import LazyCommand, LazyGroup
+
+# In pipeline order, as `pplkit --help` lists them: name, the module whose register(app) adds it, the
+# first line of its help (tests/test_cli_start.py checks each line against the command's own help).
+COMMANDS = (
+    LazyCommand("oracle", "pplkit.cli.oracle", "Train a SAC oracle and its policy zoo; evaluate, pack and refit zoos."),
+    LazyCommand("record", "pplkit.cli.record",
+                "Record rollouts of behaviour policies, every step tagged with policy id and exact log-prob."),
+    LazyCommand("label", "pplkit.cli.label",
+                "Sample segments and pairs from rollouts and label them with regret scores of an oracle."),
+    LazyCommand("plot", "pplkit.cli.label",
+                "Draw per-policy score histograms (one panel per policy) and the score-model agreement; or, with "
+                "--pair, contact sheets."),
+    LazyCommand("audit", "pplkit.cli.audit",
+                "Measure how often labels agree with Monte-Carlo ground truth from restored simulator states."),
+    LazyCommand("render", "pplkit.cli.render",
+                "Render recorded steps to uint8 images: every step and final observation, or the labelled segments' "
+                "steps."),
+    LazyCommand("import-labels", "pplkit.cli.import_labels",
+                "Import people's labels from Preference Transformer, Uni-RLHF or a CSV into a human-labels file."),
+    LazyCommand("agree", "pplkit.cli.agree",
+                "How well each score model (partial return, advantage, regret) agrees with people's answers."),
+    LazyCommand("annotate", "pplkit.cli.annotate",
+                "Ask a person which of two clips is better, in the browser, and write their answers as a labels file."),
+    LazyCommand("aggregate", "pplkit.cli.annotate",
+                "Merge several annotators' answers into one human-labels file: one pair row per pair, labelled by a "
+                "vote."),
+    LazyCommand("export", "pplkit.cli.export",
+                "Export labels (with the rollouts they were made from) for other code: one self-contained HDF5 "
+                "dataset, a Minari dataset, CPL's npz, or Preference-Transformer arrays."),
+    LazyCommand("build", "pplkit.cli.build",
+                "Run oracle → record → (refit) → label → (images) → export from TOML recipes; re-runs skip what is "
+                "up to date."),
+    LazyCommand("info", "pplkit.cli.inspect",
+                "Summarize a pplkit file (or a zoo folder): what it is, sizes, episodes per policy, label balance."),
+    LazyCommand("validate", "pplkit.cli.inspect",
+                "Check files against schema v1: shapes, dtypes, offsets, references and checksums."),
+)
+
+
+class PplkitApp(LazyGroup):
+    """The root group: :data:`COMMANDS`, each imported when it runs (``pplkit --help`` imports none of them)."""
+
+    table = COMMANDS
+
 
 app = typer.Typer(
-    cls=PplkitGroup,
+    cls=PplkitApp,
     name="pplkit",
     help=(
         "Offline preference datasets with regret labels and policy labels (CPL / PPL).\n\n"
@@ -50,21 +85,6 @@ def root(
     debug: bool = typer.Option(False, "--debug", help="Show full tracebacks instead of one-line errors."),
 ) -> None:
     """Offline preference datasets with regret labels and policy labels (CPL / PPL)."""
-
-
-# In pipeline order, as `pplkit --help` lists them.
-oracle_cmds.register(app)
-oracle_show_cmds.register(oracle_cmds.oracle_app)
-record_cmds.register(app)
-label_cmds.register(app)
-audit_cmds.register(app)
-render_cmds.register(app)
-import_labels_cmds.register(app)
-agree_cmds.register(app)
-annotate_cmds.register(app)
-export_cmds.register(app)
-build_cmds.register(app)
-inspect_cmds.register(app)
 
 
 def main() -> None:

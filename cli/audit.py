@@ -81,7 +81,7 @@ def print_report(report: dict[str, Any]) -> None:
 @with_config_options(AuditConfig)
 def audit(
     labels: Path = typer.Argument(..., help="A labels file (pplkit label) or an exported dataset file."),
-    oracle: Path = typer.Option(..., "--oracle", help="The oracle whose policy defines the truth: a zoo folder, its "
+    oracle: Path = typer.Option(..., "--oracle", help="The judge, whose policy defines the truth: a zoo folder, its "
                                                       "zoo.json, or a SAC checkpoint zip (of the rollouts' task)."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for audit.json, segments.csv, pairs.csv, values.npz and "
                                                       "the plots (made if missing)."),

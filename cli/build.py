@@ -8,13 +8,14 @@ from typing import Any
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from pplkit.build.builder import STAGES, build_many
 from pplkit.build.ray_executor import check_address
 from pplkit.build.recipe import list_recipes, load_recipe
 from pplkit.cli.errors import on_interrupt, resume_argv
+from pplkit.cli.progress import progress_bar
 from pplkit.data import DATA_ENV, recipes_dir
 from pplkit.errors import PplkitError
 
@@ -82,8 +83,8 @@ def build(
     outs = [None if out is None else (out / r.name if several else out) for r in parsed]
     on_interrupt("finished stages are kept (build.json) and a killed recording keeps its journal; the same command "
                  "skips what is done and resumes the rest", [a for a in resume_argv("") if a])
-    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=err_console, transient=True)
+    bar = progress_bar(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                       TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=err_console, transient=True)
 
     def progress(name: str, stage: str) -> Any:
         if stage == "oracle":
@@ -127,7 +128,9 @@ def build(
 
 def _print_result(parsed: Any, result: Any) -> None:
     """The stage table, the files and the dataset summary of one recipe's build."""
-    stages = Table(title=f"build {parsed.name} → {result.out}")
+    # the title as a line of its own: a table's title wraps at the table's width, mid-word for a long path
+    console.print(f"build {parsed.name} → {result.out}", soft_wrap=True, highlight=False)
+    stages = Table()
     for col in ("stage", "status", "seconds"):
         stages.add_column(col, overflow="fold")
     for report in result.stages:

@@ -10,12 +10,14 @@ line and exit 130, before, during and after a command (:mod:`pplkit.cli.interrup
 from __future__ import annotations
 
 import sys
-import types
 from typing import Any
 
 import typer
+from rich.console import Console
 from typer.core import TyperGroup
 
+from pplkit.cli.help import install as install_help
+from pplkit.cli.help import tidy_help
 from pplkit.cli.interrupt import BEFORE, INTERRUPT_EXIT, between_commands, during_command, interrupt_line
 from pplkit.errors import PplkitError
 
@@ -85,19 +87,19 @@ def _usage_message(exc: Any) -> str:
     return f"{message} — see `{where} --help`"
 
 
-HELP_OPTION_NAMES = ["-h", "--help"]
+def quiet_broken_pipe() -> None:
+    """The reader of stdout went away (``pplkit info X | head -1``): it had what it wanted, so exit 0 without a word.
 
+    stdout is pointed at /dev/null first, so that the flush at exit does not fail on the closed pipe again.
+    """
+    import os
 
-def hide_flag_types(command: Any) -> None:
-    """Show no type for on/off flags in ``--help`` (Typer prints ``<bool>`` for them), in every subcommand."""
-    # click (Typer's own copy) makes the -h/--help option once per command, on first use, from the
-    # context's help_option_names alone: make it now to reach it
-    help_option = command.get_help_option(types.SimpleNamespace(help_option_names=HELP_OPTION_NAMES))
-    for param in [*getattr(command, "params", []), *([help_option] if help_option is not None else [])]:
-        if getattr(param, "is_flag", False) and param.metavar is None:
-            param.metavar = ""
-    for sub in getattr(command, "commands", {}).values():
-        hide_flag_types(sub)
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # no real stdout (a test runner's): nothing to redirect
+        pass
+    sys.exit(0)
 
 
 class PplkitGroup(TyperGroup):
@@ -106,7 +108,11 @@ class PplkitGroup(TyperGroup):
     def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
              standalone_mode: bool = True, **extra: Any) -> Any:
         set_debug("--debug" in (sys.argv[1:] if args is None else list(args)))
-        hide_flag_types(self)
+        # rich's Console exits 1 when its reader goes away (on_broken_pipe is meant to be overridden):
+        # every console of the CLI exits 0 quietly instead
+        Console.on_broken_pipe = lambda self: quiet_broken_pipe()  # type: ignore[method-assign]
+        install_help()
+        tidy_help(self)
         during_command()
         try:
             return self._main(args, prog_name, complete_var, standalone_mode, **extra)
@@ -123,6 +129,10 @@ class PplkitGroup(TyperGroup):
                 raise
             print_error(exc.message)
             sys.exit(USER_ERROR_EXIT)
+        except click_exceptions.NoArgsIsHelpError as exc:  # `pplkit`, `pplkit export`: the help is the answer
+            if exc.format_message().strip():  # (rich has printed it already; plain click returns it)
+                typer.echo(exc.format_message())
+            sys.exit(USER_ERROR_EXIT)
         except click_exceptions.UsageError as exc:
             if debug_enabled():
                 raise
@@ -138,6 +148,8 @@ class PplkitGroup(TyperGroup):
             sys.exit(1)
         except KeyboardInterrupt:
             _interrupted()
+        except BrokenPipeError:
+            quiet_broken_pipe()
         except Exception as exc:  # noqa: BLE001 - the last line of defence against tracebacks
             if debug_enabled():
                 raise

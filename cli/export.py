@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import typer
@@ -26,13 +27,15 @@ export_app = typer.Typer(
 
 LABELS_HELP = "A labels file (pplkit label) or an exported dataset file."
 ROLLOUTS_HELP = "Rollouts file to use instead of the one named in the labels' provenance (its checksum must match)."
-ORACLE_HELP = ("Oracle for reference episodes the rollouts lack: a zoo folder, its zoo.json, or a SAC checkpoint zip "
-               "(a checkpoint named in the labels' provenance is never opened).")
+ORACLE_HELP = ("The judge, whose deterministic action gives the oracle reference episodes the rollouts lack: a zoo "
+               "folder, its zoo.json, or a SAC checkpoint zip (a checkpoint named in the labels' provenance is never opened).")
 ORACLE_POLICY_HELP = "Zoo entry to use as the oracle (id or alias)."
-IMAGES_HELP = ("Images file (pplkit render) of the labels' rollouts whose frames to carry (checked by content checksum; "
-               "default: the rollouts' own frames, if they have any).")
+IMAGES_HELP = "Images file (pplkit render) of the labels' rollouts whose frames to carry (checked by content checksum)."
+IMAGES_DEFAULT = " \\[default: the rollouts' own frames, if they have any]"
 
 
+CPL_COMPRESSION_HELP = ("Compression of the npz: none (np.savez) or gzip (np.savez_compressed: smaller, slower); "
+                        "the same option as the HDF5 writers'. \\[default: none]")
 OUT_OPTION_HELP = "The output, as for the OUT argument (every command names its output with --out / -o)."
 
 
@@ -53,6 +56,23 @@ def _print(result: object, rows: dict[str, object]) -> None:
     console.print(table)
 
 
+def _say(line: str) -> None:
+    """A line of the export's progress (above the spinner on a terminal): the reference episodes it records now."""
+    console.print(line, soft_wrap=True, highlight=False, markup=False)
+
+
+def reference_note(ref: dict | None) -> str | None:
+    """What the export did for the reference scores: the rollouts' own episodes, or episodes it recorded (most of its time)."""
+    if not ref:
+        return None
+    recorded = [r.get("policy") or role for role, r in ((k, ref.get(k)) for k in ("random", "oracle")) if r and r.get("source") == "env"]
+    if not recorded:
+        return (f"reference scores: from the rollouts' own random/oracle episodes ({ref.get('num_episodes')} each); "
+                "nothing recorded")
+    return (f"reference scores: recorded {ref.get('num_episodes')} episodes each of {' and '.join(recorded)} "
+            "(--reference-episodes N sets how many)")
+
+
 def _config(options: dict | None) -> ExportConfig:
     config = ExportConfig(**options_from_mapping(ExportConfig, options or {}, "the command line", flags=True))
     config.check()
@@ -68,7 +88,7 @@ def hdf5(
     rollouts: Path | None = typer.Option(None, "--rollouts", help=ROLLOUTS_HELP),
     oracle: Path | None = typer.Option(None, "--oracle", help=ORACLE_HELP),
     oracle_policy: str = typer.Option("oracle", "--oracle-policy", help=ORACLE_POLICY_HELP),
-    images: Path | None = typer.Option(None, "--images", help=IMAGES_HELP),
+    images: Path | None = typer.Option(None, "--images", help=IMAGES_HELP + IMAGES_DEFAULT),
     options: dict | None = None,
 ) -> None:
     """One self-contained dataset file: flat steps, segments, pairs, labels, scores, policy labels, spaces, env, provenance.
@@ -84,13 +104,20 @@ def hdf5(
 
     config = _config(options)
     out = _output(out_arg, out_opt)
-    with console.status("exporting dataset…"):
+    with console.status("exporting dataset (and recording reference episodes if the rollouts have none)…"):
         res = export_hdf5(labels, out, rollouts=rollouts, reference_episodes=config.reference_episodes,
                           reference_seed=config.reference_seed, compression=config.compression, oracle=oracle,
-                          oracle_policy=oracle_policy, images=images)
+                          oracle_policy=oracle_policy, images=images, notify=_say)
     _print(res, {"pairs": res.pairs, "segments": res.segments, "steps": res.details["steps"],
                  "episodes": res.details["episodes"], "frames": res.details["frames"], "ref_min_score": res.details["ref_min_score"],
                  "ref_max_score": res.details["ref_max_score"], "content_sha256": res.details["content_sha256"]})
+    from pplkit.storage.h5 import open_h5, read_attr
+
+    with open_h5(res.path) as f:
+        stored = read_attr(f, "reference_scores")
+    note = reference_note(json.loads(stored) if isinstance(stored, str) else None)
+    if note:
+        console.print(note, soft_wrap=True, highlight=False)
 
 
 @export_app.command("minari")
@@ -98,13 +125,17 @@ def hdf5(
 def minari(
     labels: Path = typer.Argument(..., help=LABELS_HELP),
     dataset_id: str = typer.Argument(..., help="Minari dataset id, (namespace/)name-vN, e.g. pplkit/pendulum/mixed-v0."),
-    root: Path | None = typer.Option(None, "--root", help="Minari datasets folder (default $MINARI_DATASETS_PATH or ~/.minari/datasets)."),
+    root: Path | None = typer.Option(
+        None, "--out", "-o", "--root",
+        help="Minari datasets folder the dataset is written into, as DATASET_ID's path (default $MINARI_DATASETS_PATH or "
+             "~/.minari/datasets)."),
     rollouts: Path | None = typer.Option(None, "--rollouts", help=ROLLOUTS_HELP),
     force: bool = typer.Option(False, "--force", help="Replace an existing dataset of that id."),
     oracle: Path | None = typer.Option(None, "--oracle", help=ORACLE_HELP),
     oracle_policy: str = typer.Option("oracle", "--oracle-policy", help=ORACLE_POLICY_HELP),
     images: Path | None = typer.Option(
-        None, "--images", help=IMAGES_HELP + " Observations become Dict(state, image); needs a frame of every step."),
+        None, "--images", help=IMAGES_HELP + " Observations become Dict(state, image); needs a frame of every step."
+                               + IMAGES_DEFAULT),
     options: dict | None = None,
 ) -> None:
     """A Minari dataset (HDF5 backend) of the episodes, policy labels in its infos; pairs in a sidecar file.
@@ -112,7 +143,7 @@ def minari(
     Needs pplkit\\[minari]. Load it with minari.load_dataset(DATASET_ID). With frames, observations
     are Dict(state=Box, image=Box(0, 255, (H, W, 3), uint8)), N + 1 per episode (Minari stores images as JPEG).
 
-    Example: pplkit export minari labels.h5 pplkit/pendulum/mixed-v0 --root ./minari
+    Example: pplkit export minari labels.h5 pplkit/pendulum/mixed-v0 --out ./minari
 
     Example: pplkit export minari labels.h5 pplkit/button-press/images-v0 --images images.h5
     """
@@ -120,25 +151,29 @@ def minari(
 
     config = _config(options)
     jpeg = config.minari_jpeg
-    with console.status("exporting Minari dataset…"):
+    with console.status("exporting Minari dataset (and recording reference episodes if the rollouts have none)…"):
         res = export_minari(labels, dataset_id, root=root, rollouts=rollouts, force=force,
                             reference_episodes=config.reference_episodes, reference_seed=config.reference_seed,
-                            oracle=oracle, oracle_policy=oracle_policy, images=images, jpeg=jpeg)
+                            oracle=oracle, oracle_policy=oracle_policy, images=images, jpeg=jpeg, notify=_say)
     images_text = "—" if res.details["images"] is None else "{}×{} (Dict observations state, image; {})".format(
         *res.details["images"], "JPEG" if jpeg else "raw")
     _print(res, {"dataset id": dataset_id, "episodes": res.details["episodes"], "images": images_text, "pairs": res.pairs,
                  "segments": res.segments, "preference sidecar": res.details["sidecar"]})
+    note = reference_note(res.details.get("reference_scores"))
+    if note:
+        console.print(note, soft_wrap=True, highlight=False)
 
 
 @export_app.command("cpl")
-@with_config_options(ExportConfig, only=("cpl_layout", "cpl_compress"))
+@with_config_options(ExportConfig, only=("cpl_layout", "compression"), helps={"compression": CPL_COMPRESSION_HELP})
 def cpl(
     labels: Path = typer.Argument(..., help=LABELS_HELP),
     out_arg: Path | None = typer.Argument(None, metavar="OUT", help="Output .npz for CPL's FeedbackBuffer."),
     out_opt: Path | None = typer.Option(None, "--out", "-o", help=OUT_OPTION_HELP),
     rollouts: Path | None = typer.Option(None, "--rollouts", help=ROLLOUTS_HELP),
     images: Path | None = typer.Option(
-        None, "--images", help=IMAGES_HELP + " obs becomes CPL's image obs (N, L, 3, H, W) uint8; state_obs keeps the states."),
+        None, "--images", help=IMAGES_HELP + " obs becomes CPL's image obs (N, L, 3, H, W) uint8; state_obs keeps the states."
+                               + IMAGES_DEFAULT),
     options: dict | None = None,
 ) -> None:
     """CPL's segment npz: obs (N,L,D), action (N,L,A), reward (N,L), label and score_<model> keys.
@@ -156,7 +191,11 @@ def cpl(
     config = _config(options)
     layout = config.cpl_layout
     out = _output(out_arg, out_opt)
-    res = export_cpl(labels, out, rollouts=rollouts, layout=layout, compress=config.cpl_compress, images=images)
+    if config.compression == "lzf":
+        raise PplkitError("--compression lzf: an npz is a zip file, compressed with gzip's deflate or not at all",
+                          "pass --compression gzip (np.savez_compressed) or none")
+    compress = config.compression == "gzip"
+    res = export_cpl(labels, out, rollouts=rollouts, layout=layout, compress=compress, images=images)
     images_text = "—" if res.details["images"] is None else "{}×{} (obs N, L, 3, H, W)".format(*res.details["images"])
     _print(res, {"layout": layout, "images": images_text, "segments written": res.details["segments_written"],
                  "pairs": res.pairs,

@@ -10,11 +10,6 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from pplkit.label.analysis import format_score
-from pplkit.label.kl_bound import summary_line
-from pplkit.storage.validate import validate_file
-from pplkit.summary import summarize_file
-
 console = Console()
 
 
@@ -40,14 +35,60 @@ def _fmt(value: object, digits: int = 3) -> str:
     return str(value)
 
 
+def _zoo_info(path: Path, as_json: bool) -> None:
+    """``pplkit info ZOO``: the zoo's env and its entries (what ``pplkit oracle show`` checks by sha256)."""
+    from pplkit.oracle.zoo import load_zoo
+
+    zoo = load_zoo(path)
+    if as_json:
+        typer.echo(json.dumps({"kind": "zoo", "path": str(path), "env_id": zoo.env.env_id, "seed": zoo.seed,
+                               "entries": [e.to_dict() for e in zoo.entries]}, indent=2, sort_keys=True, default=str))
+        return
+    table = Table(title=f"policy zoo {path} ({zoo.env.env_id})")
+    table.add_column("id", no_wrap=True)
+    for col in ("role", "target", "step", "success (ep)", "held-out (ep)"):
+        table.add_column(col, overflow="fold")
+    for e in zoo.entries:
+        table.add_row(e.id, e.role, _fmt(e.milestone, 2), str(e.train_step), f"{e.success_rate:.2f} ({e.success_episodes})",
+                      "—" if e.heldout_rate is None else f"{e.heldout_rate:.2f} ({e.heldout_episodes})")
+    console.print(table)
+    console.print("record from it with pplkit record --zoo; label with pplkit label --oracle; checksums: pplkit oracle show",
+                  soft_wrap=True, highlight=False)
+
+
+def _reference_line(ref: dict[str, Any] | None) -> str:
+    """The reference returns of a dataset, which its normalized score uses (docs/EXPORT.md)."""
+    if not ref:
+        return "reference scores: none stored"
+    def role(name: str) -> str:
+        r = ref.get(name)
+        if not r:
+            return f"{name} —"
+        where = "recorded at export" if r.get("source") == "env" else "from the rollouts"
+        return f"{name} {_fmt(r.get('return_mean'), 2)} ({where})"
+    return (f"reference scores (mean return of {ref.get('num_episodes')} episodes each; normalized = 100 × (return − "
+            f"random) / (oracle − random)): {role('random')}, {role('oracle')}")
+
+
 def info(
-    path: Path = typer.Argument(..., help="A rollouts, labels, dataset or images file."),
+    path: Path = typer.Argument(..., help="A rollouts, labels, dataset or images file, or a policy zoo folder."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
-    """Summarize a pplkit file: what it is, sizes, episodes per policy, label balance.
+    """Summarize a pplkit file (or a zoo folder): what it is, sizes, episodes per policy, label balance.
+
+    A dataset also shows its reference scores (the random and oracle returns its normalized score uses).
 
     Example: pplkit info rollouts.h5 --json
+
+    Example: pplkit info datasets/oracles/button-press-v3
     """
+    if path.is_dir() and (path / "zoo.json").is_file():
+        _zoo_info(path, as_json)
+        return
+    from pplkit.label.analysis import format_score
+    from pplkit.label.kl_bound import summary_line
+    from pplkit.summary import summarize_file
+
     summary = summarize_file(path)
     if as_json:
         typer.echo(json.dumps(summary, indent=2, sort_keys=True))
@@ -68,6 +109,8 @@ def info(
             t.add_row(p["id"], p["kind"], str(p["episodes"]), str(p["steps"]), _fmt(p["success_rate"], 2),
                       _fmt(p["mean_return"], 1), _checkpoint_success(p), _fmt(p["train_step"]))
         console.print(t)
+    if "reference_scores" in summary:
+        console.print(_reference_line(summary["reference_scores"]), soft_wrap=True, highlight=False)
     if "frames" in summary:
         fr = summary["frames"]
         render = fr["render"]
@@ -129,6 +172,8 @@ def validate(
 
     Example: pplkit validate rollouts.h5 labels.h5
     """
+    from pplkit.storage.validate import validate_file
+
     bad = 0
     for path in paths:
         report = validate_file(path)

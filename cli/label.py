@@ -6,18 +6,15 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from pplkit.cli.options import with_config_options
+from pplkit.cli.progress import progress_bar
 from pplkit.errors import PplkitError
-from pplkit.label.analysis import PlotConfig, analyze_labels, format_score, kl_share_table, plot_labels
-from pplkit.label.kl_bound import summary_line
-from pplkit.label.labeller import LabelConfig, label_rollouts, load_label_oracle
+from pplkit.label.analysis import PlotConfig
+from pplkit.label.labeller import LabelConfig
 from pplkit.options import options_from_mapping
-from pplkit.storage.atomic import check_output_folder
-from pplkit.storage.labels import read_labels
-from pplkit.storage.paths import refuse_overlap
 
 console = Console(stderr=True)
 out_console = Console()
@@ -28,7 +25,9 @@ def label(
     rollouts: Path = typer.Argument(..., help="Rollouts file written by pplkit record."),
     out: Path = typer.Option(..., "--out", "-o", help="Labels file to write (atomically)."),
     oracle: str | None = typer.Option(
-        None, "--oracle", help="Oracle: a zoo folder, its zoo.json, or a SAC checkpoint zip. Not needed for --score reward."),
+        None, "--oracle", help="The judge whose critics score the segments: a zoo folder, its zoo.json, or a SAC "
+                               "checkpoint zip (record's --zoo names where the policies come from). Not needed for "
+                               "--score reward."),
     oracle_policy: str = typer.Option("oracle", "--oracle-policy", help="Zoo entry to use as the oracle (id or alias)."),
     options: dict | None = None,
 ) -> None:
@@ -40,11 +39,13 @@ def label(
 
     Example: pplkit label rollouts.h5 --score reward --segments 200 --ranked-lists 10 --out lists.h5
     """
+    from pplkit.label.labeller import label_rollouts, load_label_oracle  # torch: not imported by --help
+
     config = LabelConfig(**options_from_mapping(LabelConfig, options or {}, "the command line", flags=True))
     config.check()
     loaded = load_label_oracle(config, oracle, oracle_policy)
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TimeRemainingColumn(), console=console, transient=True) as bar:
+    with progress_bar(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      TimeRemainingColumn(), console=console, transient=True) as bar:
         task = bar.add_task("critic pass (states)", total=None)
         mc_task = None
 
@@ -62,6 +63,9 @@ def label(
 
 
 def _print_result(labels, out: Path) -> None:  # type: ignore[no-untyped-def]
+    from pplkit.label.analysis import analyze_labels, format_score
+    from pplkit.label.kl_bound import summary_line
+
     info = analyze_labels(labels)
     bal = info["balance"]
     stats = labels.attrs.get("critic_pass", {})
@@ -112,6 +116,8 @@ def print_kl_share(console: Console, share: dict | None) -> None:
     """The policy-regret parts per behaviour policy and the share of the score that is KL (if stored)."""
     if not share:
         return
+    from pplkit.label.analysis import kl_share_table
+
     columns, rows = kl_share_table(share)
     t = Table(title="policy-regret parts per behaviour policy (segment means)",
               caption="KL % = the share of the score that is KL: the mean of |KL + KL tail| / "
@@ -138,6 +144,11 @@ def plot(
 
     Example: pplkit plot dataset.h5 --pair 3 --every 8 --out plots/
     """
+    from pplkit.label.analysis import plot_labels
+    from pplkit.storage.atomic import check_output_folder
+    from pplkit.storage.labels import read_labels
+    from pplkit.storage.paths import refuse_overlap
+
     given = options_from_mapping(PlotConfig, options or {}, "the command line", flags=True)
     config = PlotConfig(**given)
     bins, every, pair = config.bins, config.every, list(config.pair or ())

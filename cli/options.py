@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
+import re
 import shlex
 from collections.abc import Callable
 from typing import Any
@@ -33,14 +34,52 @@ def _cli_type(field: OptionField) -> Any:
     return field.kind | None
 
 
-def _help(field: OptionField) -> str:
-    """The field's help, with its default unless the text already says it (``[…]``)."""
-    text = field.info.help
-    default = field.default
-    if "[" in text or default is None or default is dataclasses.MISSING or field.kind is bool:
+_PROSE_DEFAULT = re.compile(r"\s*\((?:default:?|defaults? to)\s+((?:[^()]|\((?:[^()]|\([^()]*\))*\))*)\)")
+_TAIL_DEFAULT = re.compile(r"[;.]\s*[Dd]efault:?\s+([^()]+?)\.?$")
+_INNER_DEFAULT = re.compile(r";\s*default:?\s+([^()]+)(?=\)\.?$)")
+_BRACKET_DEFAULT = re.compile(r"\s*\[([^\[\]]+)\]\.?$")
+_NONE_DEFAULT = re.compile(r"\bnone \(default\)")
+_SAID = re.compile(r"\\\[default: [^\]]*\]$")
+
+
+def shown_default(value: Any) -> str:
+    """A default as ``--help`` shows it: ``0.3``, ``256,256`` (a list as its comma form)."""
+    return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value) if isinstance(value, tuple) \
+        else (f"{value:g}" if isinstance(value, float) else str(value))
+
+
+def default_text(text: str, default: Any = None) -> str:
+    """``text`` with its default said one way, Typer's: ``… [default: X]`` at the end (markup-escaped).
+
+    Schema help texts say a default in prose where it is computed or explained — ``(default 0.3,
+    CPL's)``, ``…; default: drawn``, ``[256,256]``, ``none (default), gzip or lzf`` — and the
+    declared default, if any, is otherwise appended: each becomes ``[default: …]`` at the end.
+    """
+    said: str | None = None
+    if _SAID.search(text):
+        return text  # said already
+    if _NONE_DEFAULT.search(text):
+        text, said = _NONE_DEFAULT.sub("none", text), "none"
+    elif (m := _PROSE_DEFAULT.search(text)) is not None:
+        text, said = (text[:m.start()] + text[m.end():]).strip(), m.group(1).strip()
+    elif (m := _BRACKET_DEFAULT.search(text)) is not None:
+        text, said = text[:m.start()], m.group(1).strip()
+    elif (m := _TAIL_DEFAULT.search(text)) is not None:
+        text, said = text[:m.start()], m.group(1).strip()
+    elif (m := _INNER_DEFAULT.search(text)) is not None:
+        text, said = text[:m.start()] + text[m.end():], m.group(1).strip()
+    elif default is not None and default is not dataclasses.MISSING and not isinstance(default, bool):
+        said = shown_default(default)
+    if said is None:
         return text
-    shown = ",".join(str(v) for v in default) if isinstance(default, tuple) else str(default)
-    return f"{text} [{shown}]"
+    text = text.rstrip()
+    # "\\[": Typer reads help as rich markup, where a bare [default: …] is a style tag and vanishes
+    return f"{text if text.endswith(('.', ')', ']')) else text + '.'} \\[default: {said}]"
+
+
+def _help(field: OptionField) -> str:
+    """The field's help, its default said as ``[default: …]`` (:func:`default_text`)."""
+    return default_text(field.info.help, field.default)
 
 
 def _flags(field: OptionField) -> tuple[str, ...]:
@@ -51,9 +90,12 @@ def _flags(field: OptionField) -> tuple[str, ...]:
     return (flag, *field.info.extra_flags)
 
 
-def with_config_options(cls: type, *, values: str = "options",
-                        only: tuple[str, ...] | None = None) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+def with_config_options(cls: type, *, values: str = "options", only: tuple[str, ...] | None = None,
+                        helps: dict[str, str] | None = None) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Decorate a Typer command so that it also takes every CLI option of ``cls`` (or those named in ``only``).
+
+    ``helps`` replaces the help text of some fields for this command (``export cpl``'s
+    ``--compression`` is the npz's, not HDF5's).
 
     The command's own parameters stay first (in their order); the generated ones follow in
     field order. The command is called with ``values`` = ``{name: value}`` of the generated
@@ -71,7 +113,8 @@ def with_config_options(cls: type, *, values: str = "options",
         if clash:
             raise TypeError(f"{fn.__name__} declares {clash} itself and through {cls.__name__}")
         generated = [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=_cli_type(f),
-                                       default=typer.Option(None, *_flags(f), help=_help(f), show_default=False))
+                                       default=typer.Option(None, *_flags(f), help=(helps or {}).get(f.name) or _help(f),
+                                                           show_default=False))
                      for f in fields]
         own = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own]
 

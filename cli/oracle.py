@@ -14,6 +14,7 @@ from rich.table import Table
 from pplkit.cli.errors import on_interrupt
 from pplkit.cli.options import command_line, with_config_options
 from pplkit.cli.policies import POLICY_HELP, policy_keys
+from pplkit.cli.progress import PlainProgress, progress_bar
 from pplkit.errors import PplkitError
 from pplkit.options import options_from_mapping
 from pplkit.oracle.evaluate import EvalConfig
@@ -21,10 +22,12 @@ from pplkit.oracle.refit import RefitConfig
 from pplkit.oracle.train import TrainConfig
 
 console = Console()
+# One option names the environment in every command (record, oracle train, oracle eval): --env, with --task its alias.
+ENV_HELP = "Environment: a Meta-World v3 task (button-press-v3) or a Gymnasium id with a Box action space (Pendulum-v1)."
 oracle_app = typer.Typer(
     name="oracle",
     help="Train a SAC oracle and its policy zoo; evaluate, pack and refit zoos.\n\n"
-         "Example: pplkit oracle train --task button-press-v3 --steps 120000 --out runs/bp",
+         "Example: pplkit oracle train --env button-press-v3 --steps 120000 --out runs/bp",
     no_args_is_help=True,
 )
 
@@ -36,9 +39,9 @@ class RichTrainReporter:
     otherwise the reporter owns its bar.
     """
 
-    def __init__(self, progress: Progress | None = None) -> None:
+    def __init__(self, progress: Progress | PlainProgress | None = None) -> None:
         self.owned = progress is None
-        self.progress = progress or Progress(
+        self.progress = progress or progress_bar(
             TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
             TextColumn("{task.fields[last]}"), TextColumn("{task.fields[kept]}"), TimeElapsedColumn(), TimeRemainingColumn(),
             console=console, transient=False,
@@ -104,8 +107,7 @@ def _zoo_table(zoo: Any, title: str) -> Table:
 @oracle_app.command("train")
 @with_config_options(TrainConfig)
 def train(
-    task: str | None = typer.Option(None, "--task", help="Meta-World v3 task, e.g. button-press-v3."),
-    env: str | None = typer.Option(None, "--env", help="Gymnasium id with a Box action space, e.g. Pendulum-v1."),
+    env: list[str] = typer.Option([], "--env", "--task", metavar="<str>", help=ENV_HELP),  # a list: two values are refused
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: zoo.json, checkpoints/, evals.jsonl, run.json."),
     config: Path | None = typer.Option(None, "--config", help="TOML file whose keys mirror these options (command-line options win)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
@@ -121,24 +123,19 @@ def train(
     the target is kept; the oracle is the best confirmed checkpoint. Training stops early once
     a checkpoint confirms --oracle-bar.
 
-    Example: pplkit oracle train --task drawer-open-v3 --demos scripted:20 --demo-bc 0.4 --expert-labels --steps 100000 --out runs/drawer
+    Example: pplkit oracle train --env drawer-open-v3 --demos scripted:20 --demo-bc 0.4 --expert-labels --steps 100000 --out runs/drawer
     """
     from pplkit.oracle.train import check_train_output, train_options, train_oracle
 
     check_train_output(out, config)
 
-    if task is not None and env is not None:
-        raise PplkitError("both --task and --env given", "pass one of them")
-    if task is not None:
-        from pplkit.envs import describe_env
-
-        if describe_env(task).source != "metaworld":
-            raise PplkitError(f"--task {task!r} is not a Meta-World v3 task", f"use --env {task} for Gymnasium ids")
+    if len(set(env)) > 1:
+        raise PplkitError(f"two environments given: {' and '.join(dict.fromkeys(env))}", "pass one --env (or --task)")
     given = dict(options or {})
-    if task is not None or env is not None:
-        given["env"] = task if task is not None else env
+    if env:
+        given["env"] = env[0]
     cfg, steps = train_options(given, config, resume=resume)
-    where = ["--task", task] if task is not None else (["--env", env] if env is not None else [])
+    where = ["--env", env[0]] if env else []
     command = command_line(["pplkit", "oracle", "train"], TrainConfig, given, before=where,
                            after=(["--config", str(config)] if config is not None else []) + ["--out", str(out)]
                            + (["--resume"] if resume else []) + (["--force"] if force else []))
@@ -158,7 +155,8 @@ def train(
 def evaluate(
     source: Path = typer.Argument(..., help="A zoo folder, its zoo.json, or a checkpoint .zip."),
     policy: list[str] = typer.Option([], "--policy", "--policies", help=f"{POLICY_HELP}; default every policy."),
-    env: str | None = typer.Option(None, "--env", help="Env for a bare .zip without zoo.json (task or Gymnasium id)."),
+    env: str | None = typer.Option(None, "--env", "--task", help="Environment of a bare .zip without zoo.json (a Meta-World v3 "
+                                                              "task or a Gymnasium id)."),
     deterministic: bool = typer.Option(False, "--deterministic", help="Evaluate tanh(mu) instead of the sampled policy."),
     options: dict | None = None,
 ) -> None:
@@ -267,8 +265,8 @@ def refit(
     config.check()
     command = command_line(["pplkit", "oracle", "refit"], RefitConfig, given, before=[str(zoo), *map(str, rollouts)],
                            after=["--out", str(out)] + (["--force"] if force else []))
-    bar = Progress(TextColumn("[bold]critic refit"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
-                   TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False)
+    bar = progress_bar(TextColumn("[bold]critic refit"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+                       TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False)
     task = bar.add_task("refit", total=config.steps, rate="")
     t0 = time.perf_counter()
 
@@ -325,5 +323,9 @@ def card(
 
 
 def register(app: typer.Typer) -> None:
-    """Add the ``oracle`` command group to the root app."""
+    """Add the ``oracle`` command group (``show`` from :mod:`pplkit.cli.oracle_show` with it) to the root app."""
+    from pplkit.cli import oracle_show
+
+    if not any(c.name == "show" for c in oracle_app.registered_commands):
+        oracle_show.register(oracle_app)
     app.add_typer(oracle_app, name="oracle")

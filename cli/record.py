@@ -3,22 +3,26 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from pplkit.cli.errors import on_interrupt, resume_argv
 from pplkit.cli.options import with_config_options
+from pplkit.cli.progress import progress_bar
 from pplkit.envs import has_success_signal
 from pplkit.errors import PplkitError
 from pplkit.options import options_from_mapping
 from pplkit.oracle.zoo import zoo_inputs
 from pplkit.record.config import RecordConfig, resolve_behaviours
 from pplkit.record.journal import journal_dir
-from pplkit.record.recorder import RecordProgress, record_rollouts
 from pplkit.storage.paths import refuse_overlap
+
+if TYPE_CHECKING:
+    from pplkit.record.recorder import RecordProgress
 
 console = Console()
 err_console = Console(stderr=True)
@@ -27,8 +31,12 @@ err_console = Console(stderr=True)
 @with_config_options(RecordConfig)
 def record(
     out: Path = typer.Option(..., "--out", "-o", help="Rollouts file to write (HDF5)."),
-    zoo: Path | None = typer.Option(None, "--zoo", help="Policy zoo folder (from pplkit oracle train)."),
-    task: str | None = typer.Option(None, "--task", "--env", help="Environment, for --policy random or scripted without a zoo."),
+    zoo: Path | None = typer.Option(
+        None, "--zoo", help="Where the behaviour policies come from: a policy zoo folder (pplkit oracle train). The "
+                            "judge of label, audit and export is --oracle."),
+    task: str | None = typer.Option(None, "--env", "--task",
+                                    help="Environment (a Meta-World v3 task or a Gymnasium id), for --policy random or "
+                                         "scripted without a zoo."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted recording of --out (same arguments)."),
     render: int | None = typer.Option(
         None, "--render", help="Also render every step (and final observation) at this size in pixels, into frames/* of --out."),
@@ -42,6 +50,8 @@ def record(
 
     Example: pplkit record --policy scripted --env button-press-v3 --episodes 10 --render 64 --camera corner --out rollouts.h5
     """
+    from pplkit.record.recorder import record_rollouts  # torch: not imported by --help
+
     config = RecordConfig(**{"policies": (), **options_from_mapping(RecordConfig, options or {}, "the command line", flags=True)})
     config.check()
     frames = None
@@ -73,7 +83,7 @@ def record(
     columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[rate]}"), TextColumn("{task.fields[success]}"), TimeElapsedColumn()]
     # The bar starts with the first episode, so that an input error shows as one clean line.
-    bar = Progress(*columns, console=err_console)
+    bar = progress_bar(*columns, console=err_console)  # plain lines where stderr is no terminal
     unit = "episodes" if episodes is not None else "steps"
     task_id = bar.add_task(f"record ({unit})", total=total, rate="", success="")
     started = False

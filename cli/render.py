@@ -3,18 +3,22 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from pplkit.cli.errors import on_interrupt, resume_argv
 from pplkit.cli.options import with_config_options
+from pplkit.cli.progress import progress_bar
 from pplkit.options import options_from_mapping
 from pplkit.record.journal import journal_dir
 from pplkit.render.config import RenderConfig
-from pplkit.render.rollouts import RenderProgress, render_rollouts
+
+if TYPE_CHECKING:
+    from pplkit.render.rollouts import RenderProgress
 
 console = Console()
 err_console = Console(stderr=True)
@@ -39,14 +43,17 @@ def render(
 
     Example: pplkit render rollouts.h5 --camera cpl --hide-goal --out images.h5   (CPL's image view)
     """
+    from pplkit.render.rollouts import render_rollouts
+
     config = RenderConfig(**options_from_mapping(RenderConfig, options or {}, "the command line", flags=True))
     config.check()
     settings = config.settings()
     if resume and not journal_dir(out).exists():
         err_console.print(f"no journal of an interrupted render of {out}: rendering from the start")
     on_interrupt(f"finished units are kept in {journal_dir(out)}", resume_argv())
-    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=err_console)
+    bar = progress_bar(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                       console=err_console)
     task = bar.add_task("render (frames)", total=None, rate="")
     started = False
 

@@ -19,13 +19,15 @@ import dataclasses
 import difflib
 import json
 from functools import lru_cache
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import gymnasium as gym
 import numpy as np
 
 from pplkit.errors import PplkitError
 from pplkit.options import check_options, option
+
+if TYPE_CHECKING:  # gymnasium (0.3 s) is imported where an env is looked up or made, not by `pplkit --help`
+    import gymnasium as gym
 
 METAWORLD_ENTRY_POINT = "pplkit.envs:make_metaworld_env"
 
@@ -114,6 +116,8 @@ def is_metaworld_task(name: str) -> bool:
 
 
 def _gymnasium_ids() -> list[str]:
+    import gymnasium as gym
+
     return sorted(gym.envs.registry.keys())
 
 
@@ -141,6 +145,8 @@ def describe_env(
             seed=seed,
             max_episode_steps=max_episode_steps,
         )
+    import gymnasium as gym
+
     if name in gym.envs.registry:
         spec = gym.envs.registry[name]
         if not isinstance(spec.entry_point, str):
@@ -213,6 +219,8 @@ def make_env(
             desc.env_id, seed=desc.seed, max_episode_steps=desc.max_episode_steps, **desc.kwargs
         )
     elif desc.source == "gymnasium":
+        import gymnasium as gym
+
         # A description usually comes from a file someone else wrote: never import the entry
         # point it names (that would run any code the file asks for). Only environments
         # registered in this Python process are built, and only by their registered entry point.
@@ -250,6 +258,8 @@ def make_env(
 
 def check_spaces(env: gym.Env, name: str) -> None:
     """pplkit handles flat ``Box`` observations and ``Box`` actions (schema v1)."""
+    import gymnasium as gym
+
     if not isinstance(env.action_space, gym.spaces.Box):
         raise PplkitError(
             f"{name!r} has action space {env.action_space}", "pplkit needs a continuous Box action space"

@@ -7,6 +7,7 @@ label stage made a cycle).
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,10 @@ def summarize_file(path: Path | str) -> dict[str, Any]:
         header = {k: read_attr(f, k) for k in ("kind", "schema_version", "pplkit_version", "created_utc", "command", "content_sha256")}
     summary: dict[str, Any] = {"path": str(path), "size_bytes": os.path.getsize(path), **header}
     kind = header["kind"]
+    if kind == "dataset":  # the returns a normalized score is measured against (pplkit export, docs/EXPORT.md)
+        with open_h5(path) as f:
+            ref = read_attr(f, "reference_scores")
+        summary["reference_scores"] = json.loads(ref) if isinstance(ref, str) else None
     if kind in ("rollouts", "dataset"):
         rollouts = read_rollouts(path, lazy=True)  # the steps stay on disk: only shapes and episode tables are read
         summary["rollouts"] = summarize_rollouts(rollouts)

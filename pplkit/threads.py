@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 
-import torch
 from threadpoolctl import threadpool_limits
 
 
@@ -21,6 +20,8 @@ def compute_threads(n: int) -> Iterator[None]:
     on the second core of this 2-core machine, 55% more CPU for a recording at the same wall
     time (``OMP_NUM_THREADS=1`` had the same effect from outside).
     """
+    import torch  # here, not at import: the CLI's --help reads configs of modules that import this one
+
     before = torch.get_num_threads()
     torch.set_num_threads(int(n))
     try:

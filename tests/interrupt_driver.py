@@ -5,7 +5,8 @@ process (``sys.argv[0]`` is ``pplkit``, as for the installed script) and, at ``P
 SIGINT to itself with ``os.kill`` — the signal a terminal's Ctrl-C sends, delivered to
 whatever Python is doing then:
 
-* ``import`` — while the CLI's command modules are being imported (before any command);
+* ``import`` — while the command's module is being imported (before its work; the root group
+  imports it when the command is resolved);
 * ``claim`` — right after the command locked an output (``output_lock``): mid-computation;
 * ``h5-temp`` — when an HDF5 file is closed under its temp name, before the rename: mid-write;
 * ``renamed`` — right after an output was renamed into place;
@@ -28,9 +29,14 @@ def _interrupt() -> None:
     os.kill(os.getpid(), signal.SIGINT)
 
 
+# The command modules: the root group imports the one of the command being run (pplkit.cli.lazy).
+_COMMAND_MODULES = {f"pplkit.cli.{m}" for m in ("oracle", "record", "label", "audit", "render", "import_labels", "agree",
+                                                "annotate", "export", "build", "inspect")}
+
+
 class _OnImport(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):  # type: ignore[no-untyped-def]
-        if name == "pplkit.cli.oracle":
+        if name in _COMMAND_MODULES:
             sys.meta_path.remove(self)
             _interrupt()
         return None

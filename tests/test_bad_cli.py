@@ -29,9 +29,10 @@ CASES = [
     # oracle train / eval / show
     (["oracle", "train", "--out", "{out}/run"], "no environment given"),
     (["oracle", "train", "--env", "Pendulum-v1", "--out", "{out}/run"], "no step budget"),
-    (["oracle", "train", "--task", "Pendulum-v1", "--steps", "100", "--out", "{out}/run"], "not a Meta-World v3 task"),
+    (["oracle", "train", "--task", "Pendulm-v1", "--steps", "100", "--out", "{out}/run"], "did you mean Pendulum-v1"),
     (["oracle", "train", "--env", "Pendulm-v1", "--steps", "100", "--out", "{out}/run"], "did you mean Pendulum-v1"),
-    (["oracle", "train", "--env", "Pendulum-v1", "--task", "button-press-v3", "--steps", "9", "--out", "{out}/r"], "both --task and --env"),
+    (["oracle", "train", "--env", "Pendulum-v1", "--task", "button-press-v3", "--steps", "9", "--out", "{out}/r"],
+     "two environments given"),
     (["oracle", "train", "--env", "Pendulum-v1", "--steps", "lots", "--out", "{out}/run"], "Invalid value for '--steps'"),
     (["oracle", "eval", "{out}/missing"], "does not exist"),
     (["oracle", "eval", "{zoo}", "--episodes", "0"], "--episodes must be positive"),

@@ -26,7 +26,7 @@ def files(tmp_path_factory):
 def test_every_command_that_writes_names_its_output_with_out_and_o():
     tree = command_tree()
     writers = ["oracle train", "oracle pack", "oracle refit", "record", "label", "render", "plot", "export hdf5", "export cpl",
-               "export pt", "build"]
+               "export minari", "export pt", "build"]
     for command in writers:
         assert "--out" in tree[command] and "-o" in tree[command], command
 

@@ -180,7 +180,7 @@ def test_render_and_export_options_come_from_their_configs_on_the_command_line_a
         assert (field.info.flags(field.name) in tree["render"]) == field.info.cli, field.name
     used = {"export hdf5": ("reference_episodes", "reference_seed", "compression"),
             "export minari": ("reference_episodes", "reference_seed", "minari_jpeg"),
-            "export cpl": ("cpl_layout", "cpl_compress")}
+            "export cpl": ("cpl_layout", "compression")}  # cpl_compress: recipes; the CLI says --compression gzip
     for command, names in used.items():
         for field in option_fields(ExportConfig):
             assert (field.info.flags(field.name) in tree[command]) == (field.name in names), (command, field.name)

@@ -31,7 +31,7 @@ def assert_user_error(result, fragment: str) -> None:
     "args, fragment",
     [
         (["--task", "button-press-v9", "--steps", "10"], "did you mean button-press-v3"),
-        (["--task", "Pendulum-v1", "--steps", "10"], "not a Meta-World v3 task"),
+        (["--task", "Pendulm-v1", "--steps", "10"], "did you mean Pendulum-v1"),  # --task: the same option as --env
         (["--env", "Pendulm-v1", "--steps", "10"], "did you mean Pendulum-v1"),
         (["--task", "button-press-v3", "--steps", "10", "--milestones", "0.5,0.2"], "not in increasing order"),
         (["--task", "button-press-v3", "--steps", "10", "--milestones", "0.2,1.5"], "outside (0, 1]"),
@@ -40,7 +40,7 @@ def assert_user_error(result, fragment: str) -> None:
         (["--task", "button-press-v3", "--steps", "0"], "steps must be positive"),
         (["--task", "button-press-v3"], "no step budget"),
         (["--steps", "10"], "no environment given"),
-        (["--task", "button-press-v3", "--env", "Pendulum-v1", "--steps", "10"], "both --task and --env"),
+        (["--task", "button-press-v3", "--env", "Pendulum-v1", "--steps", "10"], "two environments given"),
     ],
 )
 def test_bad_train_options(tmp_path, args, fragment):

@@ -9,7 +9,17 @@ Config: :class:`pplkit.audit.config.AuditConfig`.
 Output: an audit folder (audit.json, segments.csv, pairs.csv, values.npz, audit_<model>.png): :class:`AuditResult`.
 """
 
-from pplkit.audit.config import AuditConfig
-from pplkit.audit.run import AUDIT_FILE, AuditResult, audit_labels
+import importlib
+from typing import Any
 
 __all__ = ["AUDIT_FILE", "AuditConfig", "AuditResult", "audit_labels"]
+
+_HOME = {"AuditConfig": "config", "AUDIT_FILE": "run", "AuditResult": "run", "audit_labels": "run"}
+
+
+def __getattr__(name: str) -> Any:
+    # audit.run (torch, through the labeller) is imported when one of its names is used, not by
+    # ``pplkit audit --help``, which reads only audit.config.
+    if name in _HOME:
+        return getattr(importlib.import_module(f"pplkit.audit.{_HOME[name]}"), name)
+    raise AttributeError(f"module 'pplkit.audit' has no attribute {name!r}")

@@ -14,7 +14,17 @@ Modules: :mod:`~pplkit.build.builder` (stage keys, skipping what is up to date, 
 ``--ray``). Build is the one package that imports every stage.
 """
 
-from pplkit.build.builder import BuildResult, build, build_many
-from pplkit.build.recipe import Recipe, load_recipe
+import importlib
+from typing import Any
 
 __all__ = ["BuildResult", "Recipe", "build", "build_many", "load_recipe"]
+
+_HOME = {"BuildResult": "builder", "build": "builder", "build_many": "builder", "Recipe": "recipe", "load_recipe": "recipe"}
+
+
+def __getattr__(name: str) -> Any:
+    # The builder imports every stage: it is imported when one of its names is used, not by every
+    # import of pplkit.build.recipe.
+    if name in _HOME:
+        return getattr(importlib.import_module(f"pplkit.build.{_HOME[name]}"), name)
+    raise AttributeError(f"module 'pplkit.build' has no attribute {name!r}")

@@ -19,10 +19,17 @@ convention (1 = segment ``a`` preferred, 0 = ``b``, 0.5 = tie) to the target's, 
 atomically. See ``docs/EXPORT.md``.
 """
 
-from pplkit.export.cpl import export_cpl
-from pplkit.export.hdf5 import export_hdf5
-from pplkit.export.minari import export_minari
-from pplkit.export.pt import export_pt
-from pplkit.export.source import ExportSource, load_source
+import importlib
+from typing import Any
 
 __all__ = ["ExportSource", "export_cpl", "export_hdf5", "export_minari", "export_pt", "load_source"]
+
+_HOME = {"export_cpl": "cpl", "export_hdf5": "hdf5", "export_minari": "minari", "export_pt": "pt",
+         "ExportSource": "source", "load_source": "source"}
+
+
+def __getattr__(name: str) -> Any:
+    # Each exporter is imported when its name is used: ``pplkit export --help`` reads only export.config.
+    if name in _HOME:
+        return getattr(importlib.import_module(f"pplkit.export.{_HOME[name]}"), name)
+    raise AttributeError(f"module 'pplkit.export' has no attribute {name!r}")

@@ -21,6 +21,7 @@ segment's steps must have frames. They are copied block by block too (16 MiB at 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 from pplkit.export.frames import export_frames, frames_origin, require_cover
@@ -46,6 +47,7 @@ def export_hdf5(
     oracle: Path | str | None = None,
     oracle_policy: str = "oracle",
     images: Path | str | None = None,
+    notify: Callable[[str], None] | None = None,
 ) -> ExportResult:
     """Write ``out`` (kind ``dataset``) from ``labels`` and their verified rollouts.
 
@@ -56,36 +58,39 @@ def export_hdf5(
     ``reference_episodes=None`` takes the reference scores from the rollouts' random/oracle
     episodes where present (else records 10 episodes each); ``N`` records N episodes of each.
     Oracle episodes need ``oracle`` (a zoo folder or checkpoint zip, entry ``oracle_policy``):
-    a checkpoint named in the labels' provenance is never opened.
+    a checkpoint named in the labels' provenance is never opened. ``notify`` gets a line before
+    reference episodes are recorded (:func:`pplkit.export.reference.reference_scores`).
     """
     refuse_overlap({"--out": out}, {"the labels file it reads": labels, "the rollouts file it reads": rollouts,
                                     "the images file it reads": images, "the oracle it reads": zoo_inputs(oracle)})
     with claim_output(out):  # a second export of the same file fails now, not after the work
         return _export_hdf5(labels, out, rollouts, reference_episodes, reference_seed, compression, command,
-                            oracle, oracle_policy, images)
+                            oracle, oracle_policy, images, notify)
 
 
 def _export_hdf5(labels: Path | str, out: Path | str, rollouts: Path | str | None, reference_episodes: int | None,
                  reference_seed: int, compression: str | None, command: str | None, oracle: Path | str | None = None,
-                 oracle_policy: str = "oracle", images: Path | str | None = None) -> ExportResult:
+                 oracle_policy: str = "oracle", images: Path | str | None = None,
+                 notify: Callable[[str], None] | None = None) -> ExportResult:
     src = load_source(labels, rollouts, lazy=True)
     try:
         return _write_dataset(src, out, reference_episodes, reference_seed, compression, command, oracle, oracle_policy,
-                              images)
+                              images, notify)
     finally:
         src.rollouts.close()
 
 
 def _write_dataset(src: ExportSource, out: Path | str, reference_episodes: int | None, reference_seed: int,
                    compression: str | None, command: str | None, oracle: Path | str | None,
-                   oracle_policy: str, images: Path | str | None = None) -> ExportResult:
+                   oracle_policy: str, images: Path | str | None = None,
+                   notify: Callable[[str], None] | None = None) -> ExportResult:
     refuse_overlap({"--out": out}, {"the rollouts file the labels were made from": src.rollouts_path})
     r, lb = src.rollouts, src.labels
     frames, images_entry = export_frames(src, images)  # checked before the reference episodes are recorded
     if frames is not None:
         require_cover(frames, src, origin=frames_origin(src, images))
     ref = source_reference_scores(src, episodes=reference_episodes, seed=reference_seed, oracle=oracle,
-                                  oracle_policy=oracle_policy)
+                                  oracle_policy=oracle_policy, notify=notify)
     arrays = {**lb.to_arrays(), **r.to_arrays()}  # one policy table: the rollouts' (checked equal)
     provenance = dict(lb.provenance)
     if src.labels_path != src.rollouts_path:

@@ -46,7 +46,7 @@ import os
 import re
 import shutil
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -243,6 +243,7 @@ def export_minari(
     oracle_policy: str = "oracle",
     images: Path | str | None = None,
     jpeg: bool = True,
+    notify: Callable[[str], None] | None = None,
 ) -> ExportResult:
     """Write Minari dataset ``dataset_id`` under ``root`` and its preference sidecar.
 
@@ -250,13 +251,14 @@ def export_minari(
     for :func:`pplkit.export.hdf5.export_hdf5`. ``images``: an images file of the labels'
     rollouts with a frame of every step (default: the rollouts' own frames, if any): the
     observations become ``Dict(state, image)`` (see the module docstring). ``jpeg=False``
-    stores the frames raw (Minari 0.5.4's ``jpeg_encoding=False``): exact, and larger."""
+    stores the frames raw (Minari 0.5.4's ``jpeg_encoding=False``): exact, and larger. ``notify``
+    gets a line before reference episodes are recorded."""
     check_dataset_id(dataset_id)
     root_path = datasets_root(root)
     outputs = {"the Minari dataset": root_path / dataset_id, "its temporary folder": root_path / f".pplkit-minari-tmp-{os.getpid()}"}
     inputs = {"the labels file it reads": labels, "the rollouts file it reads": rollouts,
               "the images file it reads": images, "the oracle it reads": zoo_inputs(oracle)}
-    refuse_overlap(outputs, inputs, into={"--root": root_path})
+    refuse_overlap(outputs, inputs, into={"--out": root_path})
     minari = import_minari()
     src = load_source(labels, rollouts)
     refuse_overlap(outputs, {"the rollouts file the labels were made from": src.rollouts_path})
@@ -275,7 +277,7 @@ def export_minari(
                                   "install minari 0.5.4 or later for --no-jpeg, or keep JPEG")
             encoding["jpeg_encoding"] = False
     ref = source_reference_scores(
-        src, episodes=reference_episodes, seed=reference_seed, oracle=oracle, oracle_policy=oracle_policy
+        src, episodes=reference_episodes, seed=reference_seed, oracle=oracle, oracle_policy=oracle_policy, notify=notify
     )
     final = root_path / dataset_id
     if final.exists() and not force:
@@ -322,9 +324,9 @@ def export_minari(
             final = _move_into_place(tmp_root, root_path, dataset_id, force)
         except OSError as exc:  # disk full, permissions: Minari's own writes raise plain OSErrors
             raise PplkitError(f"could not write Minari dataset {dataset_id} in {root_path}: {exc.strerror or exc}",
-                              "check free disk space and permissions of the --root folder") from exc
+                              "check free disk space and permissions of the --out folder") from exc
         finally:
             shutil.rmtree(tmp_root, ignore_errors=True)
     return ExportResult(final, "minari", lb.n_pairs, lb.n_segments,
                         {"dataset_id": dataset_id, "root": str(root_path), "episodes": r.n_episodes, "sidecar": str(final / SIDECAR),
-                         "images": None if frames is None else list(frames.size)})
+                         "images": None if frames is None else list(frames.size), "reference_scores": ref})

@@ -152,7 +152,8 @@ def _load_oracle(r: Rollouts, source: Any, key: str) -> Any:
 
 
 def reference_scores(r: Rollouts, provenance: dict[str, Any], *, episodes: int | None = None, seed: int = 0,
-                     oracle: Any = None, oracle_policy: str = "oracle") -> dict[str, Any]:
+                     oracle: Any = None, oracle_policy: str = "oracle",
+                     notify: Callable[[str], None] | None = None) -> dict[str, Any]:
     """The ``reference_scores`` attribute: random and oracle figures, and ``ref_min/max_score``.
 
     ``episodes=None`` takes each role from the rollouts where present, else records
@@ -160,7 +161,9 @@ def reference_scores(r: Rollouts, provenance: dict[str, Any], *, episodes: int |
     Oracle episodes need ``oracle``: a zoo folder, its zoo.json or a checkpoint zip (entry
     ``oracle_policy``), or an already loaded :class:`pplkit.oracle.load.Oracle`; it is only
     loaded if they are recorded. A role that cannot be had by default (no ``oracle``) is
-    ``None`` with a note; asked for explicitly, it raises :class:`PplkitError`.
+    ``None`` with a note; asked for explicitly, it raises :class:`PplkitError` (before any episode
+    is recorded). ``notify`` is told, in a line, before each set of episodes is recorded (the
+    export's longest part).
     """
     if episodes is not None and episodes < 1:
         raise PplkitError(f"--reference-episodes must be at least 1, got {episodes}", "pass a positive count, or leave it out")
@@ -184,21 +187,28 @@ def reference_scores(r: Rollouts, provenance: dict[str, Any], *, episodes: int |
             oracle_ref["oracle_action"] = ORACLE_ACTION
     else:
         n = episodes
+    why = "the rollouts have none" if episodes is None else "--reference-episodes"
+    no_oracle = "no oracle was given (pplkit opens only the --oracle ZOO you pass, never a path named in a file)"
+    if oracle_ref is None and oracle is None and episodes is not None:
+        raise PplkitError(f"cannot record oracle reference episodes: {no_oracle}",
+                          "pass --oracle ZOO_DIR_OR_ZIP (the labels' oracle), or leave out --reference-episodes")
+    # opened before any episode is recorded, so that a bad --oracle fails at once (the random actor has a
+    # generator of its own and the oracle's action is deterministic: the order changes no number)
+    loaded = _load_oracle(r, oracle, oracle_policy) if oracle_ref is None and oracle is not None else None
     if random_ref is None:
+        if notify is not None:
+            notify(f"recording {n} reference episodes of uniform random actions ({why})")
         returns, success = reference_episodes(r.env, _random_actor(r.action_space, seed), n, seed, r.has_success)
         random_ref = _summary(returns, success, policy="uniform-random", source="env", seed=seed)
     if oracle_ref is None:
-        if oracle is None:
-            reason = "no oracle was given (pplkit opens only the --oracle ZOO you pass, never a path named in a file)"
-            if episodes is not None:
-                raise PplkitError(f"cannot record oracle reference episodes: {reason}",
-                                  "pass --oracle ZOO_DIR_OR_ZIP (the labels' oracle), or leave out --reference-episodes")
-            notes.append(f"oracle reference not recorded: {reason}")
+        if loaded is None:
+            notes.append(f"oracle reference not recorded: {no_oracle}")
         else:
-            loaded = _load_oracle(r, oracle, oracle_policy)
             if identity["sha256"] and loaded.sha256 and loaded.sha256 != identity["sha256"]:
                 notes.append(f"the oracle given ({loaded.id}, sha256 {loaded.sha256[:16]}…) is not the labels' oracle "
                              f"({identity['id'] or '?'}, sha256 {identity['sha256'][:16]}…)")
+            if notify is not None:
+                notify(f"recording {n} reference episodes of the oracle {loaded.id} (its deterministic action; {why})")
             returns, success = reference_episodes(r.env, _oracle_actor(loaded.model), n, seed, r.has_success)
             oracle_ref = _summary(returns, success, policy=loaded.id, source="env", seed=seed, deterministic=True,
                                   checkpoint_sha256=loaded.sha256, oracle_action=ORACLE_ACTION)
@@ -225,11 +235,11 @@ def is_current(ref: dict[str, Any] | None) -> bool:
 
 
 def source_reference_scores(src: Any, *, episodes: int | None = None, seed: int = 0, oracle: Any = None,
-                            oracle_policy: str = "oracle") -> dict[str, Any]:
+                            oracle_policy: str = "oracle", notify: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Reference scores of an export source: the ones it already carries (an exported dataset) if they
     follow the current definition (:func:`is_current`), unless ``episodes`` asks for a new measurement;
     else :func:`reference_scores` of its rollouts."""
     if episodes is None and src.reference_scores is not None and is_current(src.reference_scores):
         return src.reference_scores
-    return reference_scores(src.rollouts, src.labels.provenance, episodes=episodes, seed=seed, oracle=oracle,
+    return reference_scores(src.rollouts, src.labels.provenance, episodes=episodes, seed=seed, oracle=oracle, notify=notify,
                             oracle_policy=oracle_policy)

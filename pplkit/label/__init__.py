@@ -21,6 +21,17 @@ and ``pplkit audit``'s ground truth),
 The maths is written down in docs/LABELS.md.
 """
 
-from pplkit.label.labeller import LabelConfig, build_labels, label_rollouts
+import importlib
+from typing import Any
 
 __all__ = ["LabelConfig", "build_labels", "label_rollouts"]
+
+_HOME = {"LabelConfig": "labeller", "build_labels": "labeller", "label_rollouts": "labeller"}
+
+
+def __getattr__(name: str) -> Any:
+    # The labeller (torch) is imported when one of its names is used, not by every import of a module of
+    # this package: ``pplkit --help`` reads LabelConfig's and PlotConfig's options without torch.
+    if name in _HOME:
+        return getattr(importlib.import_module(f"pplkit.label.{_HOME[name]}"), name)
+    raise AttributeError(f"module 'pplkit.label' has no attribute {name!r}")

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import gymnasium as gym
 import numpy as np
 
 from pplkit.errors import PplkitError
+
+if TYPE_CHECKING:  # annotations only: gymnasium is imported where an env is made
+    import gymnasium as gym
 
 
 @dataclass(frozen=True)

@@ -13,14 +13,16 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import gymnasium as gym
 import numpy as np
 import pandas as pd
 
 from pplkit.envs import EnvDescription
 from pplkit.errors import DatasetFileError, PplkitError
+
+if TYPE_CHECKING:  # annotations only: gymnasium is imported where an env is made
+    import gymnasium as gym
 from pplkit.storage.h5 import is_source, read_arrays, write_h5
 from pplkit.storage.images import Frames, check_frames
 from pplkit.storage.spaces import space_from_json, space_to_json

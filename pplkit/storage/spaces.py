@@ -6,12 +6,14 @@ Infinite bounds are written as the strings ``"inf"`` / ``"-inf"`` (plain JSON ha
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import gymnasium as gym
 import numpy as np
 
 from pplkit.errors import PplkitError
+
+if TYPE_CHECKING:  # gymnasium is imported where a space is converted, not with every storage module
+    import gymnasium as gym
 
 
 def _encode(values: np.ndarray) -> Any:
@@ -36,6 +38,8 @@ def _decode(values: Any, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
 
 def space_to_dict(space: gym.Space) -> dict[str, Any]:
     """A JSON-ready description of ``space`` (Box, Discrete, MultiDiscrete, MultiBinary, Dict, Tuple)."""
+    import gymnasium as gym
+
     if isinstance(space, gym.spaces.Box):
         return {
             "type": "Box",
@@ -59,6 +63,8 @@ def space_to_dict(space: gym.Space) -> dict[str, Any]:
 
 def space_from_dict(data: dict[str, Any]) -> gym.Space:
     """Inverse of :func:`space_to_dict`; raises :class:`PplkitError` on a malformed description."""
+    import gymnasium as gym
+
     try:
         kind = data["type"]
         if kind == "Box":
