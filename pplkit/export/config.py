@@ -46,8 +46,9 @@ class ExportConfig(CheckedConfig):
     cpl_layout: str = option("pairs", flag="--layout", choices=CPL_LAYOUTS,
                              help="pairs: a-halves then b-halves, key 'label' (CPL mode comparison); "
                                   "segments: distinct segments and score keys (CPL mode rank).")
-    cpl_compress: bool = option(False, flag="--compress", off_flag="--no-compress",
-                                help="np.savez_compressed (smaller, slower); default: np.savez.")
+    cpl_compress: bool = option(False, cli=False,
+                                help="Recipes: np.savez_compressed (smaller, slower); default: np.savez. The command "
+                                     "line says --compression gzip.")
     minari_jpeg: bool = option(True, flag="--jpeg", off_flag="--no-jpeg",
                                help="With images: Minari's default JPEG encoding (lossy, small), or raw frames "
                                     "(exact, 12 KiB a 64×64 frame; needs minari 0.5.4). Default: JPEG.")
