@@ -191,7 +191,7 @@ def make_metaworld_env(
     except TypeError as exc:
         raise PplkitError(f"bad keyword argument for Meta-World task {task!r}: {exc}") from exc
     # one task name gives one env (a list of names would give a vector env)
-    return cast(gym.Env, env)
+    return cast("gym.Env", env)
 
 
 def make_env(
@@ -256,13 +256,6 @@ def make_env(
         env.action_space.seed(desc.seed)
     check_spaces(env, desc.env_id)
     return env
-
-
-def action_box(space: gym.Space) -> gym.spaces.Box:
-    """``space`` as the flat ``Box`` pplkit's actions live in; refused if it is not one."""
-    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-        raise PplkitError(f"action space {space} is not a flat Box", "pplkit records continuous Box action spaces")
-    return space
 
 
 def check_spaces(env: gym.Env, name: str) -> None:

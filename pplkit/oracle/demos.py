@@ -28,7 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from pplkit.envs import EnvDescription, action_box, make_env
+from pplkit.actions import box_space
+from pplkit.envs import EnvDescription, make_env
 from pplkit.episodes import run_episodes
 from pplkit.errors import PplkitError
 
@@ -155,7 +156,7 @@ def collect_scripted_demos(desc: EnvDescription, episodes: int, noise: tuple[flo
     finally:
         env.close()
     succ, sig = stats.successes, sigmas
-    box = action_box(env.action_space)
+    box = box_space(env.action_space)
     low, high = box.low, box.high
     demos = Demos(
         observations=np.asarray(obs_l, dtype=np.float32),
@@ -189,7 +190,7 @@ def demos_from_rollouts(path: Path | str, desc: EnvDescription) -> Demos:
     nxt[:-1] = obs[1:]
     ends = r.episode_offset + r.episode_length - 1  # the last row of each episode: its final observation
     nxt[ends] = np.asarray(r.final_observation, dtype=np.float32)
-    space = action_box(r.action_space)
+    space = box_space(r.action_space)
     demos = Demos(
         observations=obs,
         next_observations=nxt,
