@@ -257,6 +257,14 @@ def action_box(space: gym.Space) -> gym.spaces.Box:
     return space
 
 
+def observation_box(space: gym.Space) -> gym.spaces.Box:
+    """``space`` as the flat ``Box`` schema v1 stores observations in; refused if it is not one."""
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise PplkitError(f"observation space {space} is not a flat Box",
+                          "schema v1 stores flat Box observations; wrap the env with FlattenObservation")
+    return space
+
+
 def check_spaces(env: gym.Env, name: str) -> None:
     """pplkit handles flat ``Box`` observations and ``Box`` actions (schema v1)."""
     if not isinstance(env.action_space, gym.spaces.Box):

@@ -64,7 +64,7 @@ def run_episodes(envs: Sequence[gym.Env], episodes: int, act: Act, reset: Reset,
     while active.any():
         idx = np.flatnonzero(active)
         actions = act(np.stack([obs[i] for i in idx]), current[idx])
-        for j, i in enumerate(idx):
+        for j, i in enumerate(idx.tolist()):  # Python ints: env and slot indices
             nxt, reward, terminated, truncated, info = envs[i].step(actions[j])
             if on_step is not None:
                 on_step(int(current[i]), obs[i], actions[j], nxt, float(reward), bool(terminated), bool(truncated), info)

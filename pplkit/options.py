@@ -208,7 +208,9 @@ def _convert(field: OptionField, value: Any) -> Any:
     if field.info.parse is not None:
         return field.info.parse(value)
     if field.kind is tuple:
-        what = f"a list of {_WORDS[field.item].removeprefix('an ').removeprefix('a ')}s"  # type: ignore[index]
+        item = field.item
+        assert item is not None  # _unpack gives every tuple field its item type (tuple[X, ...])
+        what = f"a list of {_WORDS[item].removeprefix('an ').removeprefix('a ')}s"
         if isinstance(value, str):
             items: Any = comma_items(value)
             parse = True
@@ -217,7 +219,7 @@ def _convert(field: OptionField, value: Any) -> Any:
         else:
             raise ValueError(f"is not {what}")
         try:
-            out = tuple(_scalar(field.item, v, parse=parse) for v in items)  # type: ignore[arg-type]
+            out = tuple(_scalar(item, v, parse=parse) for v in items)
         except ValueError:
             raise ValueError(f"is not {what}") from None
         if not out:

@@ -148,7 +148,8 @@ def _reused_values(folder: Path, manifest: dict[str, Any]) -> dict[int, tuple[fl
     cols = [np.asarray(arrays[k], np.float64) for k in _VALUE_KEYS[1:]]
     if any(c.shape != keys.shape or not np.all(np.isfinite(c)) for c in cols):
         raise PplkitError(f"--reuse {folder}: {VALUES_FILE} is damaged", "rerun that audit")
-    return {int(k): tuple(float(c[i]) for c in cols) for i, k in enumerate(keys)}  # type: ignore[misc]
+    v_hard, var_hard, v_soft, var_soft = cols
+    return {int(k): (float(v_hard[i]), float(var_hard[i]), float(v_soft[i]), float(var_soft[i])) for i, k in enumerate(keys)}
 
 
 def _group(policies: list[str], pa: np.ndarray, pb: np.ndarray) -> np.ndarray:

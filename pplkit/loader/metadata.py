@@ -17,13 +17,15 @@ class DatasetInfo:
     """The metadata of an opened dataset file (see the module docstring).
 
     The opener (:class:`pplkit.loader.dataset.PreferenceDataset`) sets ``path``, ``attrs``
-    (root attributes), ``_shapes`` (every schema array's shape), ``_arrays`` (the arrays read
-    into memory, which always include the per-episode, per-segment, per-pair and policy tables)
-    and ``_group_attrs`` (the ``policy_labels`` group's attributes).
+    (root attributes), ``lazy`` (whether per-step arrays stay on disk), ``_shapes`` (every
+    schema array's shape), ``_arrays`` (the arrays read into memory, which always include the
+    per-episode, per-segment, per-pair and policy tables) and ``_group_attrs`` (the
+    ``policy_labels`` group's attributes).
     """
 
     path: Path
     attrs: dict[str, Any]
+    lazy: bool
     _shapes: dict[str, tuple[int, ...]]
     _arrays: dict[str, Any]
     _group_attrs: dict[str, dict[str, Any]]
@@ -163,7 +165,10 @@ class DatasetInfo:
     @property
     def image_shape(self) -> tuple[int, int, int] | None:
         """``(H, W, 3)`` of the frames, or ``None`` without frames."""
-        return tuple(self._shapes["frames/image"][1:]) if self.has_images else None  # type: ignore[return-value]
+        if not self.has_images:
+            return None
+        _, height, width, channels = self._shapes["frames/image"]  # (F, H, W, 3): the reader checked it
+        return (height, width, channels)
 
     @property
     def render(self) -> dict[str, Any] | None:

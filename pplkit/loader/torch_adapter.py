@@ -182,6 +182,8 @@ def _pair_loader_class() -> type:
             super().__init__(dataset, **kwargs)
             self._packer = packer
 
+        # why the ignore below: torch types DataLoader.__iter__ as its private _BaseDataLoaderIter; a PairLoader
+        # yields the unpacked batches instead (a DataLoader's users only iterate it)
         def __iter__(self) -> Iterator[dict[str, Any]]:  # type: ignore[override]
             batches = super().__iter__()
             if self._packer is None:

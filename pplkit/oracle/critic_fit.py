@@ -133,10 +133,12 @@ def fit_critic(model: Any, rollouts: Transitions, online: Transitions | None, fi
                         next_q = next_q - alpha * next_log_prob.reshape(-1, 1)
                         target_q = rewards + (1 - dones) * fit.gamma * next_q
                     current_q = critic(obs, actions)
-                    loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
-                    losses.append(loss.item())  # type: ignore[union-attr]
+                    # SB3's 0.5 · Σ over the critics, started at the first term so the sum is a Tensor
+                    critic_losses = [F.mse_loss(q, target_q) for q in current_q]
+                    loss = 0.5 * sum(critic_losses[1:], critic_losses[0])
+                    losses.append(loss.item())
                     optimizer.zero_grad()
-                    loss.backward()  # type: ignore[union-attr]
+                    loss.backward()
                     optimizer.step()
                     if (lo + j) % fit.target_update_interval == 0:
                         polyak_update(critic.parameters(), critic_target.parameters(), fit.tau)

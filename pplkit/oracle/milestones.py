@@ -122,8 +122,29 @@ class Choice:
 Measure = Callable[[Checkpoint], None]  # fills in screen/confirm of the checkpoint it is given
 
 
-def _confirmed(cps: Sequence[Checkpoint]) -> list[Checkpoint]:
-    return [c for c in cps if c.confirm is not None]
+@dataclasses.dataclass(frozen=True)
+class _Measured:
+    """A checkpoint and one measurement it has (its screen or its confirm), as a float."""
+
+    cp: Checkpoint
+    value: float
+
+
+def _confirmed(cps: Sequence[Checkpoint]) -> list[_Measured]:
+    """The confirmed checkpoints with their confirmed values, in the order of ``cps``."""
+    return [_Measured(c, float(c.confirm)) for c in cps if c.confirm is not None]
+
+
+def _screened(cps: Sequence[Checkpoint]) -> list[_Measured]:
+    """The screened checkpoints with their screens, in the order of ``cps``."""
+    return [_Measured(c, float(c.screen)) for c in cps if c.screen is not None]
+
+
+def _confirm_of(c: Checkpoint) -> float:
+    """The confirmed value of ``c``, which a ``confirm`` callback has measured."""
+    if c.confirm is None:
+        raise ValueError(f"the checkpoint at step {c.step} has no confirmed value: the confirm callback did not measure it")
+    return float(c.confirm)
 
 
 def _densify(cps: Sequence[Checkpoint], target: float, screen: Measure) -> None:
@@ -132,8 +153,7 @@ def _densify(cps: Sequence[Checkpoint], target: float, screen: Measure) -> None:
     An untrained policy counts as a screen of 0 before the first checkpoint, so a curve that is
     already over the target at its first evaluation is screened densely from the start.
     """
-    screened = [c for c in cps if c.screen is not None]
-    brackets = [(-1, 0.0)] + [(c.step, float(c.screen)) for c in screened]  # type: ignore[arg-type]
+    brackets = [(-1, 0.0)] + [(m.cp.step, m.value) for m in _screened(cps)]
     for (lo, v_lo), (hi, v_hi) in zip(brackets, brackets[1:]):
         if (v_lo - target) * (v_hi - target) < 0:
             for c in cps:
@@ -141,19 +161,18 @@ def _densify(cps: Sequence[Checkpoint], target: float, screen: Measure) -> None:
                     screen(c)
 
 
-def _best(cps: Sequence[Checkpoint]) -> Checkpoint | None:
+def _best(cps: Sequence[Checkpoint]) -> _Measured | None:
     """Highest confirmed value, the latest step among equals (its critic has trained longest)."""
     done = _confirmed(cps)
-    return max(done, key=lambda c: (float(c.confirm), c.step)) if done else None  # type: ignore[arg-type]
+    return max(done, key=lambda m: (m.value, m.cp.step)) if done else None
 
 
 def choose_oracle(cps: Sequence[Checkpoint], bar: float, confirm: Measure, max_confirm: int = 3) -> Choice | None:
     """The best confirmed checkpoint; if none reaches ``bar`` yet, the best-screened (and the last) are confirmed first."""
     best = _best(cps)
-    if best is None or float(best.confirm) < bar - EPS:  # type: ignore[arg-type]
-        screened = sorted((c for c in cps if c.screen is not None and c.confirm is None),
-                          key=lambda c: (-float(c.screen), -c.step))  # type: ignore[arg-type]
-        todo = screened[:max_confirm]
+    if best is None or best.value < bar - EPS:
+        screened = sorted((m for m in _screened(cps) if m.cp.confirm is None), key=lambda m: (-m.value, -m.cp.step))
+        todo = [m.cp for m in screened[:max_confirm]]
         if cps and cps[-1].confirm is None and cps[-1] not in todo:
             todo.append(cps[-1])
         for c in todo:
@@ -161,8 +180,8 @@ def choose_oracle(cps: Sequence[Checkpoint], bar: float, confirm: Measure, max_c
         best = _best(cps)
     if best is None:
         return None
-    value = float(best.confirm)  # type: ignore[arg-type]
-    return Choice(None, best.step, value, best.confirm_episodes, value >= bar - EPS)
+    value = best.value
+    return Choice(None, best.cp.step, value, best.cp.confirm_episodes, value >= bar - EPS)
 
 
 def choose_milestones(
@@ -189,13 +208,14 @@ def choose_milestones(
                 if c.screen is not None and c.screen >= t - EPS:
                     if c.confirm is None:
                         confirm(c)
-                    if float(c.confirm) >= t - EPS:  # type: ignore[arg-type]
-                        out.append(Choice(t, c.step, float(c.confirm), c.confirm_episodes, True))  # type: ignore[arg-type]
+                    value = _confirm_of(c)
+                    if value >= t - EPS:
+                        out.append(Choice(t, c.step, value, c.confirm_episodes, True))
                         break
         final = cps[-1] if cps else None
         if final is not None and final.confirm is None:
             confirm(final)
-        oracle = None if final is None else Choice(None, final.step, float(final.confirm), final.confirm_episodes, True)  # type: ignore[arg-type]
+        oracle = None if final is None else Choice(None, final.step, _confirm_of(final), final.confirm_episodes, True)
         return out, oracle
     if rule != "nearest":
         raise ValueError(f"unknown selection rule {rule!r}")
@@ -207,19 +227,19 @@ def choose_milestones(
                 out.append(Choice(t, oracle.step, oracle.value, oracle.episodes, oracle.within_tolerance))
             continue
         _densify(cps, t, screen)
-        by_screen = sorted((c for c in cps if c.screen is not None), key=lambda c: (abs(float(c.screen) - t), c.step))  # type: ignore[arg-type]
+        by_screen = [m.cp for m in sorted(_screened(cps), key=lambda m: (abs(m.value - t), m.cp.step))]
         for limit in (max_confirm, 2 * max_confirm):
             for c in by_screen[:limit]:
                 if c.confirm is None:
                     confirm(c)
-            if any(abs(float(c.confirm) - t) <= tolerance + EPS for c in _confirmed(cps)):  # type: ignore[arg-type]
+            if any(abs(m.value - t) <= tolerance + EPS for m in _confirmed(cps)):
                 break
         done = _confirmed(cps)
         if not done:
             continue
-        near = min(done, key=lambda c: (abs(float(c.confirm) - t), c.step))  # type: ignore[arg-type]
-        value = float(near.confirm)  # type: ignore[arg-type]
-        out.append(Choice(t, near.step, value, near.confirm_episodes, abs(value - t) <= tolerance + EPS))
+        near = min(done, key=lambda m: (abs(m.value - t), m.cp.step))
+        value = near.value
+        out.append(Choice(t, near.cp.step, value, near.cp.confirm_episodes, abs(value - t) <= tolerance + EPS))
     return out, oracle
 
 
@@ -300,7 +320,7 @@ def verify_on_heldout(
         for block, cp in enumerate(order[:max_attempts]):
             value = _held(cp, block, heldout)
             if accept(value):
-                return Verified(first.target, cp.step, float(cp.confirm), cp.confirm_episodes,  # type: ignore[arg-type]
+                return Verified(first.target, cp.step, _confirm_of(cp), cp.confirm_episodes,
                                 value, cp.heldout_episodes, block, block + 1, True)
         cp = order[0]
         return Verified(first.target, cp.step, first.value, first.episodes, float(cp.heldout["0"]),
@@ -312,19 +332,19 @@ def verify_on_heldout(
     confirmed = _confirmed(list(cps.values()))
     verified_oracle = None
     if oracle is not None:
-        over = sorted((c for c in confirmed if hits(None)(float(c.confirm))),  # type: ignore[arg-type]
-                      key=lambda c: (-float(c.confirm), -c.step))  # type: ignore[arg-type]
-        verified_oracle = tries(oracle, over, hits(None))
+        over = sorted((m for m in confirmed if hits(None)(m.value)), key=lambda m: (-m.value, -m.cp.step))
+        verified_oracle = tries(oracle, [m.cp for m in over], hits(None))
     out: list[Verified] = []
     for ch in chosen:
-        if ch.target is not None and ch.target >= bar - EPS:
+        if ch.target is None:
+            raise ValueError(f"the milestone choice at step {ch.step} has no target (only the oracle's has none)")
+        if ch.target >= bar - EPS:
             if verified_oracle is not None:
                 out.append(dataclasses.replace(verified_oracle, target=ch.target))
             continue
-        t = float(ch.target)  # type: ignore[arg-type]
-        near = sorted((c for c in confirmed if hits(t)(float(c.confirm))),  # type: ignore[arg-type]
-                      key=lambda c: (abs(float(c.confirm) - t), c.step))  # type: ignore[arg-type]
-        out.append(tries(ch, near, hits(t)))
+        t = float(ch.target)
+        near = sorted((m for m in confirmed if hits(t)(m.value)), key=lambda m: (abs(m.value - t), m.cp.step))
+        out.append(tries(ch, [m.cp for m in near], hits(t)))
     return out, verified_oracle
 
 

@@ -175,7 +175,8 @@ def check_refit_output(out: Path, zoo: Path, rollouts: Sequence[Path], replace: 
 def sac_settings(zoo: Zoo, data: dict[str, Any]) -> dict[str, Any]:
     """The oracle's SAC settings: lr and batch from zoo.json's config, else the checkpoint's plain ``data``; γ, τ and
     the target interval from ``data``; else SB3's defaults. Also the Adam arguments (fused where it trained fused)."""
-    config = zoo.meta.get("config") if isinstance(zoo.meta.get("config"), dict) else {}
+    config_value = zoo.meta.get("config")
+    config: dict[str, Any] = config_value if isinstance(config_value, dict) else {}
 
     def number(value: Any, kind: type) -> Any:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0

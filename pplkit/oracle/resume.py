@@ -99,7 +99,9 @@ def save_resume_files(model: Any, resume_dir: Path, stem: str, save_buffer: bool
             weights[name] = opt.state_dict()
     if getattr(model, "log_ent_coef", None) is not None:
         weights["log_ent_coef"] = model.log_ent_coef.detach().clone()
-    np_state = np.random.get_state()
+    # legacy=True is get_state's default; numpy's stub types the no-argument call as the dict form
+    np_state = np.random.get_state(legacy=True)
+    assert isinstance(np_state, tuple)  # the global RandomState is MT19937, whose legacy state is the tuple
     env_meta, arrays = _env_state(model)
     arrays["torch_rng"] = torch.get_rng_state().numpy()
     arrays["numpy_keys"] = np.asarray(np_state[1], dtype=np.uint32)
@@ -120,7 +122,8 @@ def save_resume_files(model: Any, resume_dir: Path, stem: str, save_buffer: bool
         torch.save(weights, tmp)
     with atomic_output(resume_dir / f"{stem}-arrays.npz") as tmp:
         with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+            # why the ignore below: numpy's stub checks each **arrays value against allow_pickle: bool too
+            np.savez(fh, **arrays)  # type: ignore[arg-type]
     if save_buffer:
         buf = model.replay_buffer
         n = buf.buffer_size if buf.full else buf.pos
@@ -134,7 +137,8 @@ def save_resume_files(model: Any, resume_dir: Path, stem: str, save_buffer: bool
             data["demo_share"] = np.array(buf.demo_share, dtype=np.float64)
         with atomic_output(resume_dir / f"{stem}-buffer.npz") as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, **data)
+                # why the ignore below: numpy's stub checks each **data value against allow_pickle: bool too
+                np.savez(fh, **data)  # type: ignore[arg-type]
         pointer["buffer"] = f"resume/{stem}-buffer.npz"
     with atomic_output(resume_dir / f"{stem}-state.json") as tmp:
         tmp.write_text(json.dumps(state) + "\n")

@@ -62,8 +62,11 @@ class Transitions:
     @classmethod
     def concat(cls, parts: list[Transitions]) -> Transitions:
         """The rows of ``parts`` one after another."""
-        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                     ("observations", "actions", "rewards", "next_observations", "dones")),
+        def joined(field: str) -> np.ndarray:
+            return np.concatenate([getattr(p, field) for p in parts])
+
+        return cls(observations=joined("observations"), actions=joined("actions"), rewards=joined("rewards"),
+                   next_observations=joined("next_observations"), dones=joined("dones"),
                    episodes=sum(p.episodes for p in parts))
 
     def packed(self) -> torch.Tensor:

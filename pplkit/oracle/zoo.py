@@ -312,10 +312,13 @@ def _finite_or_null(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_finite_or_null(v) for v in value]
     return value
+
+
 def refit_summary(record: dict[str, Any]) -> dict[str, Any]:
     """The short form of a ``refit`` record that labels carry in their provenance (parent, rollouts, steps, TD errors)."""
-    td = record.get("td_error") if isinstance(record.get("td_error"), dict) else {}
-    parent = record.get("parent") if isinstance(record.get("parent"), dict) else {}
+    td_value, parent_value = record.get("td_error"), record.get("parent")
+    td: dict[str, Any] = td_value if isinstance(td_value, dict) else {}
+    parent: dict[str, Any] = parent_value if isinstance(parent_value, dict) else {}
     return {
         "parent_zoo_sha256": parent.get("zoo_sha256"),
         "parent_oracle_sha256": parent.get("oracle_sha256"),

@@ -149,7 +149,7 @@ def resolve_policies(
     if not source.exists():
         raise PplkitError(f"{source} does not exist", "pass a zoo folder, its zoo.json, or a checkpoint .zip")
     zoo = _open_zoo(source)
-    out = []
+    out: list[tuple[str, Any, EnvDescription, ZooEntry | None]] = []
     if zoo is None:
         refuse_non_checkpoint(source)
         if env is None:

@@ -18,7 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from pplkit.envs import EnvDescription, has_success_signal
+from pplkit.envs import EnvDescription, action_box, has_success_signal
 from pplkit.record.behaviours import Behaviour
 from pplkit.record.sim_state import SimStateSpec
 from pplkit.record.slot import FrameSource
@@ -79,10 +79,10 @@ def assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, n
     policy_of_episode = np.array([p for p, _ in order], dtype=np.int32)
     E = len(parts)
     T = int(lengths.sum())
-    act_dim = int(env.action_space.shape[0])
+    act_dim = int(action_box(env.action_space).shape[0])
     widths = {"observations": obs_dim, "actions": act_dim, "dist_mean": act_dim, "dist_log_std": act_dim}
     dtypes: dict[str, Any] = {"terminations": bool, "truncations": bool, "success": bool}
-    step_keys = STEP_KEYS
+    step_keys: tuple[str, ...] = STEP_KEYS
     if sim is not None:
         step_keys = (*STEP_KEYS, "sim_state")
         widths["sim_state"], dtypes["sim_state"] = sim.size, np.float64
@@ -102,7 +102,9 @@ def assemble(order: list[tuple[int, int]], get: Callable[[int, int], dict[str, n
         steps["timestep"] = (np.arange(T, dtype=np.int64) - np.repeat(offsets, lengths)).astype(np.int32)
         steps["policy"] = np.repeat(policy_of_episode, lengths)
     else:
-        columns = {key: ((T, widths[key]) if key in widths else (T,), dtypes.get(key, np.float32)) for key in step_keys}
+        # name -> (shape, dtype) of each RowBlocks column
+        columns: dict[str, tuple[tuple[int, ...], Any]] = {
+            key: ((T, widths[key]) if key in widths else (T,), dtypes.get(key, np.float32)) for key in step_keys}
         columns.update({"episode": ((T,), np.int32), "timestep": ((T,), np.int32), "policy": ((T,), np.int32)})
         read_keys = (*step_keys, "frames") if frame_size else step_keys
         if frame_size:  # written in the same pass as the steps: one read of each chunk

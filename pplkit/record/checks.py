@@ -16,7 +16,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from pplkit.envs import EnvDescription
+from pplkit.envs import EnvDescription, action_box, observation_box
 from pplkit.errors import PplkitError
 from pplkit.record.behaviours import Behaviour
 from pplkit.sizes import check_disk, check_memory
@@ -75,8 +75,8 @@ def check_sizes(desc: EnvDescription, behaviours: Sequence[Behaviour], episodes:
 
 def check_spaces(env: gym.Env, desc: EnvDescription, behaviours: Sequence[Behaviour]) -> None:
     """Refuse behaviours whose action Box or observation width is not ``env``'s."""
-    space = env.action_space
-    obs_dim = int(env.observation_space.shape[0])
+    space = action_box(env.action_space)
+    obs_dim = int(observation_box(env.observation_space).shape[0])
     for b in behaviours:
         p = b.policy
         ps = p.action_space

@@ -169,7 +169,8 @@ class Journal:
                 if compressed:
                     _savez_fast(handle, arrays)
                 else:
-                    np.savez(handle, **arrays)
+                    # why the ignore below: numpy's stub checks each **arrays value against allow_pickle: bool too
+                    np.savez(handle, **arrays)  # type: ignore[arg-type]
         except OSError as exc:
             raise PplkitError(
                 f"could not write episode {episode} of policy row {policy} to the journal {self.folder}: {exc.strerror or exc}",

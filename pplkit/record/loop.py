@@ -25,7 +25,7 @@ from collections.abc import Callable
 import gymnasium as gym
 import numpy as np
 
-from pplkit.envs import EnvDescription, make_env
+from pplkit.envs import EnvDescription, action_box, make_env, observation_box
 from pplkit.executor import Executor, Unit, unit_count
 from pplkit.record.behaviours import Behaviour
 from pplkit.record.checks import longest_episode
@@ -62,6 +62,8 @@ def selected(done_lengths: dict[int, int], episodes: int | None, steps: int | No
     if episodes is not None:
         wanted = list(range(episodes))
         return wanted if all(k in done_lengths for k in wanted) else None
+    if steps is None:
+        raise ValueError("selected() needs episodes or steps")
     total = 0
     for n, k in enumerate(sorted(done_lengths)):
         if k != n:
@@ -90,8 +92,8 @@ class EpisodeLoop:
         self.first = first
         self.progress = progress
         self.metaworld = desc.source == "metaworld"
-        self.obs_dim = int(first_env.observation_space.shape[0])
-        self.act_dim = int(first_env.action_space.shape[0])
+        self.obs_dim = int(observation_box(first_env.observation_space).shape[0])
+        self.act_dim = int(action_box(first_env.action_space).shape[0])
         self.envs: list[gym.Env | None] = [first_env] + [None] * (num_envs - 1)
         self.slots: list[EpisodeSlot | None] = [None] * num_envs
         # per episode (policy row, index): its EPISODE_KEYS, what the file's episode table needs
@@ -108,6 +110,8 @@ class EpisodeLoop:
         """Batch rows that will run an episode (episode k runs in row k mod B)."""
         if self.steps is not None:
             return list(range(self.num_envs))
+        if self.episodes is None:
+            raise ValueError("EpisodeLoop needs episodes or steps")
         rows = {k % self.num_envs for p in range(len(self.behaviours)) for k in range(self.first, self.episodes)
                 if k not in self.lengths[p]}
         return sorted(rows)
@@ -194,12 +198,15 @@ class EpisodeLoop:
             k += self.num_envs
 
     def _slot(self, j: int) -> EpisodeSlot:
-        if self.slots[j] is None:
-            if self.envs[j] is None:
-                self.envs[j] = make_env(self.desc)
-            self.slots[j] = EpisodeSlot(self.envs[j], self.obs_dim, self.act_dim, longest_episode(self.desc), self.sim,
-                                  self.frames)
-        return self.slots[j]
+        """Slot ``j``, made (with its env) the first time it is asked for."""
+        slot = self.slots[j]
+        if slot is None:
+            env = self.envs[j]
+            if env is None:
+                env = self.envs[j] = make_env(self.desc)
+            slot = self.slots[j] = EpisodeSlot(env, self.obs_dim, self.act_dim, longest_episode(self.desc), self.sim,
+                                               self.frames)
+        return slot
 
     def _run_policy(self, p: int) -> None:
         pid, policy = self.behaviours[p].record.id, self.behaviours[p].policy
@@ -219,13 +226,15 @@ class EpisodeLoop:
         while active:
             if noise_batch is not None:
                 for j in active:
-                    noise_batch[j] = self.slots[j].noise_row()
+                    noise_batch[j] = self._slot(j).noise_row()
             res = policy.sample(obs_batch, noise=noise_batch)
-            deferred = res.log_prob is None
+            log_prob = res.log_prob
+            deferred = log_prob is None
             still: list[int] = []
             for j in active:
-                slot = self.slots[j]
-                ended = slot.step(res.actions[j], None if deferred else res.log_prob[j], res.dist_mean[j], res.dist_log_std[j])
+                slot = self._slot(j)
+                ended = slot.step(res.actions[j], None if log_prob is None else log_prob[j], res.dist_mean[j],
+                                  res.dist_log_std[j])
                 self.recorded_steps += 1
                 self.steps_done += 1
                 if not ended:

@@ -61,7 +61,7 @@ class PolicyOutput(NamedTuple):
     """
 
     actions: np.ndarray
-    log_prob: np.ndarray
+    log_prob: np.ndarray | None
     dist_mean: np.ndarray
     dist_log_std: np.ndarray
 
@@ -117,6 +117,12 @@ class BehaviourPolicy(abc.ABC):
     @abc.abstractmethod
     def _sample(self, obs: np.ndarray, noise: np.ndarray | None) -> PolicyOutput:
         """Kind-specific sampling from float32 ``obs`` and the drawn ``noise``."""
+
+    def _drawn(self, noise: np.ndarray | None) -> np.ndarray:
+        """``noise`` itself: :meth:`sample` draws it for every kind with a ``noise_kind``."""
+        if noise is None:
+            raise ValueError(f"a {self.kind} policy samples with noise (B, act_dim)")
+        return noise
 
     @abc.abstractmethod
     def score(self, actions: np.ndarray, dist_mean: np.ndarray, dist_log_std: np.ndarray) -> np.ndarray:
@@ -175,7 +181,7 @@ class SACPolicy(_ActorPolicy):
 
     def _sample(self, obs: np.ndarray, noise: np.ndarray | None) -> PolicyOutput:
         mean, log_std = self.dist_params(obs)
-        unit = squashed_sample(mean, log_std, noise).astype(np.float32)
+        unit = squashed_sample(mean, log_std, self._drawn(noise)).astype(np.float32)
         return PolicyOutput(self.scaler.unscale(unit), None, mean, log_std)
 
     def score(self, actions: np.ndarray, dist_mean: np.ndarray, dist_log_std: np.ndarray) -> np.ndarray:
@@ -212,7 +218,7 @@ class _CensoredGaussianPolicy(BehaviourPolicy):
 
     def _sample(self, obs: np.ndarray, noise: np.ndarray | None) -> PolicyOutput:
         c = self.centre(obs)
-        unit = censored_sample(c, self.sigma, noise).astype(np.float32)
+        unit = censored_sample(c, self.sigma, self._drawn(noise)).astype(np.float32)
         actions = self.scaler.unscale(unit)
         # Clipped dimensions sit exactly on the bound in env units too, so a reader can tell
         # mass points from interior values by equality.
@@ -309,7 +315,7 @@ class RandomPolicy(BehaviourPolicy):
 
     def _sample(self, obs: np.ndarray, noise: np.ndarray | None) -> PolicyOutput:
         low, high = self.scaler.low, self.scaler.high
-        actions = np.minimum(low + noise * (high - low), high).astype(np.float32)
+        actions = np.minimum(low + self._drawn(noise) * (high - low), high).astype(np.float32)
         return PolicyOutput(actions, None, _nan(actions.shape), _nan(actions.shape))
 
     def score(self, actions: np.ndarray, dist_mean: np.ndarray, dist_log_std: np.ndarray) -> np.ndarray:

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from pplkit.envs import EnvDescription, describe_env, make_env
+from pplkit.envs import EnvDescription, action_box, describe_env, make_env, observation_box
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor
 from pplkit.record.assemble import PolicyStats, assemble, policy_stats, recorded_frames
@@ -171,8 +171,8 @@ def record_rollouts(
     check_spaces(first_env, desc, behaviours)
     if frames is not None:
         frames.check(first_env)
-    obs_dim = int(first_env.observation_space.shape[0])
-    act_dim = int(first_env.action_space.shape[0])
+    obs_dim = int(observation_box(first_env.observation_space).shape[0])
+    act_dim = int(action_box(first_env.action_space).shape[0])
     frame_size = frames.size if frames is not None else 0
     check_sizes(desc, behaviours, episodes, steps, obs_dim, act_dim, out_path, num_envs, frame_size)
     sim = sim_state_spec(first_env) if config.sim_state else None

@@ -24,7 +24,7 @@ the recorded step returned, bit for bit (tests/test_sim_state.py). Envs that are
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -86,6 +86,14 @@ def _mujoco_parts(env: gym.Env) -> tuple[Any, Any] | None:
     return None
 
 
+def _mujoco_model_data(env: gym.Env) -> tuple[Any, Any]:
+    """``env``'s MuJoCo ``(model, data)``; ValueError if it is not a MuJoCo env."""
+    parts = _mujoco_parts(env)
+    if parts is None:
+        raise ValueError("this env has no MuJoCo simulator state")
+    return parts
+
+
 def sim_state_spec(env: gym.Env) -> SimStateSpec | None:
     """The state layout of ``env``'s MuJoCo model, or ``None`` if it is not a MuJoCo env."""
     parts = _mujoco_parts(env)
@@ -102,7 +110,7 @@ def capture(env: gym.Env, spec: SimStateSpec, out: np.ndarray) -> None:
     """Write ``env``'s current state into ``out`` (float64, shape ``(spec.size,)``)."""
     import mujoco
 
-    model, data = _mujoco_parts(env)  # type: ignore[misc]
+    model, data = _mujoco_model_data(env)
     mujoco.mj_getState(model, data, out, spec.bitmask)
 
 
@@ -119,7 +127,7 @@ def replay_reset(env: gym.Env, seed: int, metaworld: bool | None = None) -> np.n
     """
     if is_metaworld(env) if metaworld is None else metaworld:
         # Meta-World ignores reset(seed=...): its RNG, re-seeded, picks the task and placements.
-        env.unwrapped.seed(int(seed))
+        cast(Any, env.unwrapped).seed(int(seed))  # Meta-World's seed(): not on gymnasium's Env
         obs, _ = env.reset()
     else:
         obs, _ = env.reset(seed=int(seed))
@@ -130,7 +138,8 @@ def _set_time_limit(env: gym.Env, t: int) -> None:
     e: Any = env
     while isinstance(e, gym.Wrapper):
         if isinstance(e, gym.wrappers.TimeLimit):
-            e._elapsed_steps = int(t)
+            # gymnasium types _elapsed_steps by its __init__ value (None); it counts the episode's steps
+            cast(Any, e)._elapsed_steps = int(t)
         e = e.env
 
 
@@ -156,7 +165,7 @@ def restore_step(env: gym.Env, spec: SimStateSpec, state: np.ndarray, observatio
         raise ValueError(f"the recorded state has component sizes {spec.sizes}, this env's model {current.sizes}")
     if reset_seed is not None:
         replay_reset(env, reset_seed)
-    model, data = _mujoco_parts(env)  # type: ignore[misc]
+    model, data = _mujoco_model_data(env)
     # a writable copy: MuJoCo's binding refuses read-only arrays (Ray hands units read-only views)
     state = np.array(state, dtype=np.float64, copy=True)
     mujoco.mj_setState(model, data, state, spec.bitmask)
@@ -164,7 +173,7 @@ def restore_step(env: gym.Env, spec: SimStateSpec, state: np.ndarray, observatio
     # mj_forward computes them but also rewrites the solver's warm start, so set the state again.
     mujoco.mj_forward(model, data)
     mujoco.mj_setState(model, data, state, spec.bitmask)
-    base = env.unwrapped
+    base = cast(Any, env.unwrapped)  # Meta-World's _prev_obs and curr_path_length are not on gymnasium's Env
     if is_metaworld(env):
         base._prev_obs = np.asarray(observation[:_METAWORLD_FRAME], dtype=np.float64).copy()
         base.curr_path_length = int(timestep)

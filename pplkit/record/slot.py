@@ -91,7 +91,7 @@ class EpisodeSlot:
         self.t = 0
         self.ret = 0.0
         self.goal = episode_goal(self.env)
-        self.noise = None
+        self.noise: np.ndarray | None = None  # the current block of noise rows (NOISE_BLOCK, act_dim), if the policy draws any
         self.current = np.asarray(obs, dtype=np.float32)
         return self.current
 
@@ -160,7 +160,8 @@ class EpisodeSlot:
         if deferred:
             self.log_prob[:T] = self.policy.score(self.actions[:T], self.mean[:T], self.log_std[:T])
         goal = np.zeros(0, np.float32) if self.goal is None else np.asarray(self.goal, np.float32)
-        out = {
+        # arrays, and numpy scalars for the per-episode values (0-d arrays once through the journal)
+        out: dict[str, Any] = {
             "observations": self.obs[:T].copy(), "actions": self.actions[:T].copy(),
             "rewards": self.rewards[:T].copy(), "terminations": self.term[:T].copy(),
             "truncations": self.trunc[:T].copy(), "success": self.success[:T].copy(),

@@ -42,7 +42,7 @@ def read_arrays(
             missing = [s.name for s in specs_for_kind(kind) if s.is_required(kind) and "*" not in s.name and s.name not in datasets]
             if names is None and missing:
                 raise DatasetFileError(f"{path} lacks required array {missing[0]}", "the file is damaged or incomplete")
-            arrays: dict[str, np.ndarray] = {}
+            arrays: dict[str, np.ndarray | DiskArray] = {}
             for name, ds in selected.items():
                 spec = spec_for(name)
                 if spec is None:

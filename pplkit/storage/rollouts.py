@@ -234,7 +234,8 @@ class Rollouts:
             raise DatasetFileError(f"{path} lacks the {exc.args[0]!r} attribute", "the file is damaged or incomplete") from exc
         except PplkitError as exc:
             raise DatasetFileError(f"{path}: {exc.message}") from exc
-        fields = {name: arrays[f"steps/{name}"] for name in cls.STEP_FIELDS}
+        # Rollouts' keyword arguments: arrays, optional arrays (None: absent) and the sim_state spec
+        fields: dict[str, Any] = {name: arrays[f"steps/{name}"] for name in cls.STEP_FIELDS}
         for attr, name in cls.EPISODE_FIELDS.items():
             fields[attr] = arrays.get(f"episodes/{name}")
         fields["sim_state"] = arrays.get("steps/sim_state")
@@ -288,8 +289,8 @@ def check_rollouts(r: Rollouts) -> list[str]:
     for name, refs in (("steps/policy", r.policy), ("episodes/policy", r.episode_policy)):
         if not _readable(refs):
             continue
-        low, high = _min_max(refs)
-        if low is not None and (low < 0 or high >= P):
+        bounds = _min_max(refs)
+        if bounds is not None and (bounds[0] < 0 or bounds[1] >= P):
             problems.append(f"{name}: refers to policy rows outside 0..{P - 1}")
     ids = r.policy_ids()
     if len(set(ids)) != len(ids):
@@ -312,17 +313,17 @@ def _readable(values: Any) -> bool:
     return not is_source(values) or isinstance(values, DiskArray)
 
 
-def _min_max(values: Any) -> tuple[int | None, int | None]:
-    """(min, max) of an integer column, in blocks for an on-disk one; (None, None) if empty."""
+def _min_max(values: Any) -> tuple[int, int] | None:
+    """(min, max) of an integer column, in blocks for an on-disk one; None if empty."""
     if not isinstance(values, DiskArray):
         values = np.asarray(values)
-        return (None, None) if values.size == 0 else (int(values.min()), int(values.max()))
-    low = high = None
+        return None if values.size == 0 else (int(values.min()), int(values.max()))
+    bounds: tuple[int, int] | None = None
     for block in values.blocks(CHECK_BLOCK_ROWS):
         if block.size:
-            low = int(block.min()) if low is None else min(low, int(block.min()))
-            high = int(block.max()) if high is None else max(high, int(block.max()))
-    return low, high
+            low, high = int(block.min()), int(block.max())
+            bounds = (low, high) if bounds is None else (min(bounds[0], low), max(bounds[1], high))
+    return bounds
 
 
 def write_rollouts(

@@ -74,8 +74,10 @@ class ArraySpec:
 
 
 def _a(name: str, dtype: str, shape: tuple[str, ...], units: str, doc: str, kinds: frozenset[str],
-       required: bool = True, **layout: object) -> ArraySpec:
-    return ArraySpec(name, dtype, shape, units, doc, kinds, required, **layout)  # type: ignore[arg-type]
+       required: bool = True, *, required_in: frozenset[str] = frozenset(), chunk_rows: int = 0,
+       compression: str | None = None) -> ArraySpec:
+    return ArraySpec(name, dtype, shape, units, doc, kinds, required, required_in=required_in, chunk_rows=chunk_rows,
+                     compression=compression)
 
 
 ARRAYS: tuple[ArraySpec, ...] = (

@@ -47,6 +47,10 @@ class FileHandle:
     """A pplkit file opened read-only on first use and shared by its views."""
 
     def __init__(self, path: Path | str, kinds: tuple[str, ...] | None = None) -> None:
+        self._start(path, kinds)
+
+    def _start(self, path: Path | str, kinds: tuple[str, ...] | None) -> None:
+        """A closed handle of ``path``: what ``__init__`` makes, and ``__setstate__`` in another process."""
         self.path = Path(path)
         self.kinds = kinds
         self._stack: contextlib.ExitStack | None = None
@@ -77,7 +81,7 @@ class FileHandle:
         return {"path": self.path, "kinds": self.kinds}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(state["path"], state["kinds"])  # type: ignore[misc]
+        self._start(state["path"], state["kinds"])
 
     def __del__(self) -> None:  # pragma: no cover - depends on the garbage collector
         self.close()

@@ -28,7 +28,7 @@ from pplkit.sizes import human
 from pplkit.storage.atomic import atomic_output
 from pplkit.storage.checksums import ArrayHasher, array_sha256, content_sha256
 from pplkit.storage.chunking import COMPRESSIONS, chunk_rows_of
-from pplkit.storage.schema import FILE_KINDS, SCHEMA_VERSION, resolve_dims, spec_for, specs_for_kind
+from pplkit.storage.schema import FILE_KINDS, SCHEMA_VERSION, ArraySpec, resolve_dims, spec_for, specs_for_kind
 from pplkit.storage.sources import RowBlocks, RowColumn, coalesce_blocks, is_source
 
 STR_DTYPE = h5py.string_dtype("utf-8")
@@ -289,11 +289,13 @@ def write_h5(
             data[name] = value
         else:
             data[name] = _as_spec_array(name, value)
+    specs: dict[str, ArraySpec] = {}
     for name in data:
         spec = spec_for(name)
-        assert spec is not None
+        assert spec is not None  # both branches above raised on a name outside the schema
         if kind not in spec.kinds:
             raise ValueError(f"array {name!r} does not belong in a {kind} file")
+        specs[name] = spec
     missing = [s.name for s in specs_for_kind(kind) if s.is_required(kind) and "*" not in s.name and s.name not in data]
     if missing:
         raise ValueError(f"{kind} file lacks required arrays {missing}")
@@ -303,7 +305,7 @@ def write_h5(
 
     streamed = {name: value for name, value in data.items() if is_source(value)}
     checksums = {name: array_sha256(a) for name, a in data.items() if name not in streamed}
-    root = {
+    root: dict[str, Any] = {  # the root attributes: numbers and strings
         "schema_version": SCHEMA_VERSION,
         "kind": kind,
         "pplkit_version": __version__,
@@ -316,7 +318,7 @@ def write_h5(
 
     def nbytes(name: str, a: Any) -> int:
         if name in streamed:
-            return int(np.prod(a.shape, dtype=np.int64)) * np.dtype(spec_for(name).dtype).itemsize  # type: ignore[union-attr]
+            return int(np.prod(a.shape, dtype=np.int64)) * np.dtype(specs[name].dtype).itemsize
         return a.nbytes if a.dtype != object else sum(len(str(x)) + 16 for x in a.ravel())
 
     size_hint = sum(nbytes(n, a) for n, a in data.items()) + (1 << 20)
@@ -325,14 +327,14 @@ def write_h5(
             for key, value in root.items():
                 f.attrs[key] = value
             for name, array in data.items():
-                dtype = np.dtype(spec_for(name).dtype) if name in streamed else array.dtype  # type: ignore[union-attr]
+                dtype = np.dtype(specs[name].dtype) if name in streamed else array.dtype
                 shape = tuple(array.shape)
                 kwargs: dict[str, Any] = {}
                 if dtype.kind == "O":
                     kwargs["dtype"] = STR_DTYPE
                 # Uncompressed arrays are contiguous, so a lazy reader can map them (storage.lazy_arrays);
                 # compressed ones are chunked for random segment reads.
-                array_compression = compression or spec_for(name).compression  # type: ignore[union-attr]
+                array_compression = compression or specs[name].compression
                 if array_compression and len(shape) >= 1 and shape[0] > 0 and dtype.kind != "O" and all(shape[1:]):
                     kwargs["chunks"] = (min(shape[0], chunk_rows_of(name, shape, dtype)), *shape[1:])
                     kwargs["compression"] = array_compression

@@ -6,7 +6,7 @@
   for a tie; or P(1 ≻ 2) with ``probabilities=True``, imitation's ``sample=False``). A fragment
   of L actions has L + 1 observations; the segment is the first L (s_t, a_t) and its rewards.
   imitation is imported when the gatherer is built, never by pplkit itself.
-* :func:`bpref_get_label` — a function with B-Pref's ``RewardModel.get_label`` contract:
+* :func:`bpref_get_label` — a callable with B-Pref's ``RewardModel.get_label`` contract:
   ``get_label(sa_t_1, sa_t_2, r_t_1, r_t_2)``, segments (B, L, ds + da) of concatenated
   state and action and rewards (B, L, 1), returns ``(sa_t_1, sa_t_2, r_t_1, r_t_2, labels)``
   with the skipped pairs dropped and ``labels (B', 1)`` int: 1 = the *second* segment is
@@ -22,7 +22,7 @@ passes step ids, so the Monte-Carlo draws are keyed by the query's rows, fresh p
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -117,15 +117,20 @@ def bpref_labels(answer: TeacherAnswer) -> np.ndarray:
     return out.astype(np.int64).reshape(-1, 1)
 
 
-def bpref_get_label(teacher: Teacher, obs_dim: int, behaviour: BehaviourPolicy | None = None) -> Callable[..., tuple[Any, ...]]:
-    """A function with B-Pref's ``get_label`` contract (module doc); ``obs_dim`` = B-Pref's ``ds``.
+class BPrefGetLabel:
+    """B-Pref's ``get_label`` answered by a :class:`pplkit.teacher.Teacher` (see :func:`bpref_get_label`).
 
-    Assign it over a B-Pref ``RewardModel``'s method (``reward_model.get_label = …``) to make
-    pplkit the teacher. ``get_label.last_answer`` holds the last :class:`TeacherAnswer`.
+    ``last_answer`` holds the last :class:`TeacherAnswer` (``None`` before the first call).
     """
-    ds = int(obs_dim)
 
-    def get_label(sa_t_1: np.ndarray, sa_t_2: np.ndarray, r_t_1: np.ndarray, r_t_2: np.ndarray) -> tuple[Any, ...]:
+    def __init__(self, teacher: Teacher, obs_dim: int, behaviour: BehaviourPolicy | None = None) -> None:
+        self.teacher = teacher
+        self.ds = int(obs_dim)
+        self.behaviour = behaviour
+        self.last_answer: TeacherAnswer | None = None
+
+    def __call__(self, sa_t_1: np.ndarray, sa_t_2: np.ndarray, r_t_1: np.ndarray, r_t_2: np.ndarray) -> tuple[Any, ...]:
+        ds = self.ds
         sa1, sa2 = np.asarray(sa_t_1), np.asarray(sa_t_2)
         if sa1.ndim != 3 or sa1.shape != sa2.shape or not 0 < ds < sa1.shape[2]:
             raise PplkitError(f"segments of shapes {sa1.shape} and {sa2.shape} are not (B, L, {ds} + act_dim)",
@@ -134,12 +139,18 @@ def bpref_get_label(teacher: Teacher, obs_dim: int, behaviour: BehaviourPolicy |
         rewards = np.stack([np.asarray(r_t_1, np.float32).reshape(B, L), np.asarray(r_t_2, np.float32).reshape(B, L)], 1)
         pairs = SegmentPairs(observations=np.stack([sa1[..., :ds], sa2[..., :ds]], 1).astype(np.float32),
                              actions=np.stack([sa1[..., ds:], sa2[..., ds:]], 1).astype(np.float32), rewards=rewards)
-        answer = teacher.label(_query(pairs, behaviour))
-        get_label.last_answer = answer  # type: ignore[attr-defined]
+        answer = self.teacher.label(_query(pairs, self.behaviour))
+        self.last_answer = answer
         keep = answer.keep
         if not keep.any():
             return None, None, None, None, []
         return sa_t_1[keep], sa_t_2[keep], r_t_1[keep], r_t_2[keep], bpref_labels(answer)
 
-    get_label.last_answer = None  # type: ignore[attr-defined]
-    return get_label
+
+def bpref_get_label(teacher: Teacher, obs_dim: int, behaviour: BehaviourPolicy | None = None) -> BPrefGetLabel:
+    """A callable with B-Pref's ``get_label`` contract (module doc); ``obs_dim`` = B-Pref's ``ds``.
+
+    Assign it over a B-Pref ``RewardModel``'s method (``reward_model.get_label = …``) to make
+    pplkit the teacher. ``get_label.last_answer`` holds the last :class:`TeacherAnswer`.
+    """
+    return BPrefGetLabel(teacher, obs_dim, behaviour)

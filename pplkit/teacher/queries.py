@@ -73,8 +73,9 @@ class SegmentPairs:
         """Pairs from the two sides' arrays: ``a``/``b`` map field names to (M, L, …) arrays."""
         if set(a) != set(b):
             raise PplkitError(f"the two sides give different fields: {sorted(set(a) ^ set(b))}", "give each field for a and b")
-        # why the ignore below: the keys are SegmentPairs' own (M, L, ...) array fields; mypy sees one value type for all
-        return cls(**{k: _side_by_side(a[k], b[k]) for k in a}, **shared)  # type: ignore[arg-type]
+        # SegmentPairs' own (M, 2, L, ...) array fields, named at run time: their keyword values are Any
+        arrays: dict[str, Any] = {k: _side_by_side(a[k], b[k]) for k in a}
+        return cls(**arrays, **shared)
 
     @property
     def n_pairs(self) -> int:
