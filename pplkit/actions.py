@@ -1,25 +1,22 @@
 """The map between a policy's [−1, 1] action square and an env's action Box, shared by record and label.
 
 :class:`ActionScaler` is SB3's affine map (``scale_action`` / ``unscale_action``) in float32,
-with the log-Jacobian a density in env units subtracts; :func:`box_space` refuses an action
-space that is not a flat Box. ``pplkit.record.policies`` samples in the square and sends env
+with the log-Jacobian a density in env units subtracts; :func:`pplkit.envs.action_box` refuses an
+action space that is not a flat Box. ``pplkit.record.policies`` samples in the square and sends env
 units to ``env.step``; ``pplkit.label.critic_pass`` maps the stored env-unit actions back to
 the square the critics were trained in. Shapes: actions ``(..., act_dim)``, float32.
 """
 
 from __future__ import annotations
 
-import gymnasium as gym
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from pplkit.errors import PplkitError
+from pplkit.envs import action_box
 
-
-def box_space(space: gym.Space) -> gym.spaces.Box:
-    """``space`` itself if it is a flat (1-d) Box; else :class:`PplkitError`."""
-    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-        raise PplkitError(f"action space {space} is not a flat Box", "pplkit records continuous Box action spaces")
-    return space
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 
 class ActionScaler:
@@ -29,7 +26,7 @@ class ActionScaler:
     """
 
     def __init__(self, space: gym.spaces.Box) -> None:
-        space = box_space(space)
+        space = action_box(space)
         self.low = np.asarray(space.low, dtype=np.float32)
         self.high = np.asarray(space.high, dtype=np.float32)
         self.unit = bool(np.all(self.low == -1.0) and np.all(self.high == 1.0))
@@ -53,4 +50,4 @@ class ActionScaler:
         return (2.0 * ((action - self.low) / (self.high - self.low)) - 1.0).astype(np.float32)
 
 
-__all__ = ["ActionScaler", "box_space"]
+__all__ = ["ActionScaler"]

@@ -258,6 +258,25 @@ def make_env(
     return env
 
 
+def action_box(space: gym.Space) -> gym.spaces.Box:
+    """``space`` as the flat ``Box`` pplkit's actions live in; refused if it is not one."""
+    import gymnasium as gym
+
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise PplkitError(f"action space {space} is not a flat Box", "pplkit records continuous Box action spaces")
+    return space
+
+
+def observation_box(space: gym.Space) -> gym.spaces.Box:
+    """``space`` as the flat ``Box`` schema v1 stores observations in; refused if it is not one."""
+    import gymnasium as gym
+
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise PplkitError(f"observation space {space} is not a flat Box",
+                          "schema v1 stores flat Box observations; wrap the env with FlattenObservation")
+    return space
+
+
 def check_spaces(env: gym.Env, name: str) -> None:
     """pplkit handles flat ``Box`` observations and ``Box`` actions (schema v1)."""
     import gymnasium as gym
