@@ -101,16 +101,26 @@ def info(
         r = summary["rollouts"]
         console.print(f"env [bold]{r['env_id']}[/] ({r['env_source']}): {r['episodes']} episodes, {r['steps']} steps, "
                       f"obs_dim {r['obs_dim']}, act_dim {r['act_dim']}")
-        t = Table(title="episodes per behaviour policy", caption=_MEASURE_CAPTION)
-        for col in ("policy", "kind", "episodes", "steps", "success in data", "mean return", "checkpoint success",
-                    "train step"):
-            t.add_column(col, overflow="fold")
+        # Two tables, so that each reads at 80 columns with the policy ids whole: what the data holds,
+        # then the checkpoints the policies are (their own success, measured when the zoo was made).
+        t = Table(title="episodes per behaviour policy")
+        t.add_column("policy", no_wrap=True)
+        for col in ("kind", "episodes", "steps", "success in data", "mean return"):
+            t.add_column(col)
         for p in r["policies"]:
             t.add_row(p["id"], p["kind"], str(p["episodes"]), str(p["steps"]), _fmt(p["success_rate"], 2),
-                      _fmt(p["mean_return"], 1), _checkpoint_success(p), _fmt(p["train_step"]))
+                      _fmt(p["mean_return"], 1))
         console.print(t)
+        c = Table(title="their checkpoints")
+        c.add_column("policy", no_wrap=True)
+        c.add_column("train step")
+        c.add_column("checkpoint success", no_wrap=True)
+        for p in r["policies"]:
+            c.add_row(p["id"], _fmt(p["train_step"]), _checkpoint_success(p))
+        console.print(c)
+        console.print(_MEASURE_CAPTION, highlight=False)
     if "reference_scores" in summary:
-        console.print(_reference_line(summary["reference_scores"]), soft_wrap=True, highlight=False)
+        console.print(_reference_line(summary["reference_scores"]), highlight=False)
     if "frames" in summary:
         fr = summary["frames"]
         render = fr["render"]
@@ -130,16 +140,18 @@ def info(
             t.add_column(col, overflow="fold")
         t.add_row(str(lb["a_preferred"]), str(lb["b_preferred"]), str(lb["ties"]))
         console.print(t)
-        s = Table(title="scores per behaviour policy (mean ± std)")
-        s.add_column("score model", overflow="fold")
+        # one row per (policy, score model): as many policies and models as the file has, at 80 columns
+        s = Table(title="scores per behaviour policy")
+        s.add_column("policy", no_wrap=True)
+        s.add_column("score model", no_wrap=True)
+        s.add_column("mean ± std", no_wrap=True)
         policies = sorted({p for v in lb["scores"].values() for p in v["per_policy"]})
         for p in policies:
-            s.add_column(p, overflow="fold")
-        for name, v in sorted(lb["scores"].items()):
-            s.add_row(name, *[
-                f"{format_score(v['per_policy'][p]['mean'])} ± {format_score(v['per_policy'][p]['std'])}"
-                if p in v["per_policy"] else "—" for p in policies
-            ])
+            for name, v in sorted(lb["scores"].items()):
+                if p in v["per_policy"]:
+                    st = v["per_policy"][p]
+                    s.add_row(p, name, f"{format_score(st['mean'])} ± {format_score(st['std'])}")
+            s.add_section()
         console.print(s)
         from pplkit.cli.label import print_kl_share
 

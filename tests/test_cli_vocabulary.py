@@ -62,12 +62,16 @@ def test_a_missing_or_doubled_output_is_one_error_line(files, tmp_path, argv, fr
     assert "Traceback" not in result.output and list(tmp_path.iterdir()) == []
 
 
-def test_info_at_80_columns_keeps_whole_policy_ids(files):
-    result = runner.invoke(app, ["info", str(files.rollouts_path)], env={"COLUMNS": "80"})
+@pytest.mark.parametrize("which", ["rollouts_path", "labels_path"])
+def test_info_at_80_columns_keeps_whole_policy_ids(files, which):
+    result = runner.invoke(app, ["info", str(getattr(files, which))], env={"COLUMNS": "80"})
     assert result.exit_code == 0, result.output
-    assert not re.search(r"(sac|random)[-\w.]*…", result.output)  # rich cuts a cell with "…"; folded cells lose nothing
-    first_column = "".join(line.split("│")[1].strip() for line in result.output.splitlines() if line.startswith("│"))
-    assert ORACLE_ID in first_column and "sac-step500-sr0.50" in first_column
+    assert not re.search(r"(sac|random)[-\w.]*…", result.output)  # rich cuts a cell with "…"
+    lines = result.output.splitlines()
+    assert max(len(line) for line in lines) <= 80
+    # every table cell that names a policy names it whole, on one line (no id folded over two rows)
+    cells = {c.strip() for line in lines if line.startswith("│") for c in line.split("│")[1:-1]}
+    assert {ORACLE_ID, "sac-step500-sr0.50", "random"} <= cells, sorted(cells)
 
 
 def test_plot_makes_its_own_folder_but_not_missing_parents_like_every_writer(files, tmp_path):
