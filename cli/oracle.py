@@ -17,9 +17,8 @@ from pplkit.cli.policies import POLICY_HELP, policy_keys
 from pplkit.cli.progress import PlainProgress, progress_bar
 from pplkit.errors import PplkitError
 from pplkit.options import options_from_mapping
-from pplkit.oracle.evaluate import EvalConfig
+from pplkit.oracle.config import EvalConfig, TrainConfig
 from pplkit.oracle.refit import RefitConfig
-from pplkit.oracle.train import TrainConfig
 
 console = Console()
 # One option names the environment in every command (record, oracle train, oracle eval): --env, with --task its alias.

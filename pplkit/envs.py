@@ -191,7 +191,7 @@ def make_metaworld_env(
     except TypeError as exc:
         raise PplkitError(f"bad keyword argument for Meta-World task {task!r}: {exc}") from exc
     # one task name gives one env (a list of names would give a vector env)
-    return cast(gym.Env, env)
+    return cast("gym.Env", env)  # a string: gymnasium is imported under TYPE_CHECKING only
 
 
 def make_env(
@@ -260,6 +260,8 @@ def make_env(
 
 def action_box(space: gym.Space) -> gym.spaces.Box:
     """``space`` as the flat ``Box`` pplkit's actions live in; refused if it is not one."""
+    import gymnasium as gym
+
     if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
         raise PplkitError(f"action space {space} is not a flat Box", "pplkit records continuous Box action spaces")
     return space

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import gymnasium as gym
 import numpy as np
 
 from pplkit.envs import step_success
+
+if TYPE_CHECKING:  # annotations only: importing this module (an oracle config's, at --help) loads no gymnasium
+    import gymnasium as gym
 
 # act(observations (B, obs_dim), episode ids (B,)) → actions (B, act_dim) in the env's units
 Act = Callable[[np.ndarray, np.ndarray], np.ndarray]

@@ -11,22 +11,12 @@ import json
 import subprocess
 import sys
 
-import pytest
 import typer
 
 from pplkit.cli.app import COMMANDS, app
 from tests.test_cli_help import command_tree
 
 HEAVY = ("torch", "stable_baselines3", "gymnasium", "metaworld", "mujoco", "matplotlib")
-
-# What the command modules below still import through a stage config that lives beside torch: the
-# label config (pplkit.label.labeller) and the oracle configs (pplkit.oracle.train / evaluate) move
-# to torch-free config modules in issue #31's pieces B and C; then these pass (strict: they must be
-# unmarked then).
-PENDING = {
-    "pplkit.cli.label": "LabelConfig lives in pplkit.label.labeller (torch) until #31 B's label/config.py",
-    "pplkit.cli.oracle": "TrainConfig/EvalConfig live in pplkit.oracle.train/evaluate (torch) until #31 C's oracle/config.py",
-}
 
 _PROBE = """
 import json, sys
@@ -65,20 +55,14 @@ def test_root_help_imports_no_command_module_at_all():
                                                    "pplkit.cli.interrupt", "pplkit.cli.lazy", "pplkit.cli.options"]))
 
 
-def test_every_light_command_help_imports_no_heavy_module():
-    paths = [p for p in sorted(command_tree()) if _module_of(p) not in PENDING]
+def test_every_command_help_imports_no_heavy_module():
+    paths = sorted(command_tree())
     seen = _imported_by_help(paths)
     first_heavy = next(((p, mods) for p, mods in seen.items() if mods), None)
     assert first_heavy is None, f"pplkit {first_heavy[0]} --help imported {first_heavy[1]}"
     assert len(seen) == len(paths) >= 14
-
-
-@pytest.mark.parametrize("module", sorted(PENDING))
-def test_pending_command_helps_import_no_heavy_module(module, request):
-    request.applymarker(pytest.mark.xfail(strict=True, reason=PENDING[module]))
-    paths = [p for p in sorted(command_tree()) if _module_of(p) == module]
-    seen = _imported_by_help(paths)
-    assert paths and not any(seen.values()), seen
+    # every command module is among them: label/plot and the oracle group's subcommands included
+    assert {_module_of(p) for p in paths} == {c.module for c in COMMANDS}, paths
 
 
 def test_the_root_table_lists_each_command_with_its_own_help_line():

@@ -16,6 +16,8 @@ seeds, provenance), :mod:`~pplkit.label.segments` (windows inside episodes and p
 :mod:`~pplkit.label.scores` (the score models: segment scores from per-step quantities),
 :mod:`~pplkit.label.critic_pass` (the per-step passes over a run's steps, here or as executor units),
 :mod:`~pplkit.label.critic` (the oracle's Q, V, V_soft and KL at recorded steps),
+:mod:`~pplkit.label.critic_config` (the critic pass's settings and memory bound, torch-free),
+:mod:`~pplkit.label.step_estimates` (what the pass returns: per-step estimates and its counts),
 :mod:`~pplkit.label.step_noise` (seeded draws keyed by step, so batching changes no number),
 :mod:`~pplkit.label.discounting` (discounted sums within episodes, in O(T)),
 :mod:`~pplkit.label.truncation` (the KL tail of policy-regret after a time-limited episode's end),

@@ -5,7 +5,7 @@ options are generated from it and a recipe's ``[label]`` section is read by it, 
 refuse a value the same way. It is a :class:`pplkit.options.CheckedConfig`: built means
 checked, once — each field's declared type and range, then the rules that tie fields
 together (:meth:`LabelConfig.check_rules`). The label stage's own settings objects are
-derived from it and checked when built too: :class:`pplkit.label.critic.CriticConfig` (the
+derived from it and checked when built too: :class:`pplkit.label.critic_config.CriticConfig` (the
 critic pass), :class:`pplkit.label.preferences.LabelModelConfig` (the label model and its
 corruptions) and :class:`pplkit.label.monte_carlo.MonteCarloConfig` (mc-advantage's rollouts).
 """
@@ -17,7 +17,7 @@ import functools
 from typing import Any
 
 from pplkit.errors import PplkitError
-from pplkit.label.critic import KL_LOG_STD_RANGE, Q_REDUCTIONS, CriticConfig, check_critic_memory
+from pplkit.label.critic_config import KL_LOG_STD_RANGE, Q_REDUCTIONS, CriticConfig, check_critic_memory
 from pplkit.label.kl_bound import DEFAULT_KL_LOG_STD_MIN, parse_kl_log_std_min
 from pplkit.label.monte_carlo import MAX_HORIZON as MC_MAX_HORIZON
 from pplkit.label.monte_carlo import MAX_ROLLOUTS as MC_MAX_ROLLOUTS

@@ -125,11 +125,13 @@ def pair_frames(path: Path | str, pair: int, *, every: int = 8, images: Path | s
     title = (f"{path.name} · pair {pair} · {_label_text(float(labels.label[pair]))} · "
              f"P(a≻b) = {float(labels.probability[pair]):.3f}\n"
              f"score model {labels.label_score} · frames every {every} steps of {L}")
-    captions = tuple(
-        f"{side}: segment {int(segments[i])} · policy {ids[int(policy[i])]} · score {scores[i]:.4g} · "
-        f"episode {int(episode[i])}, t = {int(start[i])}…{int(start[i]) + L - 1}"
-        for i, side in enumerate("ab"))
-    return PairFrames(pair, segments, offsets, steps, np.asarray(shown, dtype=np.uint8), title, captions)  # type: ignore[arg-type]
+
+    def caption(i: int, side: str) -> str:
+        return (f"{side}: segment {int(segments[i])} · policy {ids[int(policy[i])]} · score {scores[i]:.4g} · "
+                f"episode {int(episode[i])}, t = {int(start[i])}…{int(start[i]) + L - 1}")
+
+    captions = (caption(0, "a"), caption(1, "b"))
+    return PairFrames(pair, segments, offsets, steps, np.asarray(shown, dtype=np.uint8), title, captions)
 
 
 def zoom_of(frame_shape: tuple[int, ...]) -> int:

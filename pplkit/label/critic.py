@@ -23,8 +23,6 @@ All of it happens in the policy's [−1, 1] action units (SB3's convention).
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -40,135 +38,23 @@ from pplkit.distributions import (
     uniform_log_prob,
 )
 from pplkit.errors import PplkitError
-from pplkit.label.step_noise import NOISE_PAGE_STEPS, STREAM_KL, STREAM_VALUE_ACTIONS, StepNoise
-from pplkit.label.truncation import DEFAULT_TAIL, TAIL_METHODS, check_tail
-from pplkit.options import CheckedConfig, option
-from pplkit.sizes import check_memory
 
-Q_REDUCTIONS = ("mean", "min")
-ProgressFn = Callable[[int, int], None]
-
-
-# SB3's actor clamps its log-std to [LOG_STD_MIN, LOG_STD_MAX] = [−20, 2]: a floor at or below
-# −20 changes no SB3 policy, one above 2 would replace every log-std.
-KL_LOG_STD_RANGE = (-20.0, 2.0)
-
-
-@dataclasses.dataclass(frozen=True)
-class CriticConfig(CheckedConfig):
-    """Settings of the per-step critic pass, checked when built (:class:`pplkit.options.CheckedConfig`).
-
-    Attributes:
-        gamma: discount γ in (0, 1].
-        value_samples: N actions drawn from π*(·|s) per state for V and V_soft (≥ 2).
-        q_reduce: ``mean`` or ``min`` over the twin critics.
-        kl_samples: M Monte-Carlo samples for the KL of non-``sac`` behaviour kinds (≥ 1).
-        batch_size: (state, action) pairs per critic forward pass.
-        seed: seed of the action draws (streams :data:`STREAM_VALUE_ACTIONS`, :data:`STREAM_KL`).
-        truncation_tail: ``bootstrap`` or ``zero``, the KL after a truncated episode's end
-            (:mod:`pplkit.label.truncation`; policy-regret only).
-        tail_window: W of ``bootstrap`` in steps; ``None`` = round(1/(1 − γ)).
-        kl_log_std_min: floor on the log-std of π* and β inside KL(β ‖ π*) only (``None``: no
-            floor; docs/LABELS.md, "Bounding the log-std in the KL").
-
-    ``bootstrap`` at γ = 1 is refused where policy-regret is scored (its tail would be
-    infinite): by :class:`pplkit.label.config.LabelConfig`, which knows the score models.
-    """
-
-    gamma: float = option(0.99, low=0, low_open=True, high=1, hint="pass a discount such as 0.99", help="Discount γ.")
-    value_samples: int = option(64, low=2, hint="V needs N ≥ 2 sampled actions (its standard error needs two); CPL uses 64",
-                                help="N actions per state for V.")
-    q_reduce: str = option("mean", choices=Q_REDUCTIONS, help="Twin critics: mean or min.")
-    kl_samples: int = option(64, positive=True, hint="pass a positive number of samples", help="M samples of the KL.")
-    batch_size: int = option(65536, positive=True, hint="pass e.g. 65536 (state, action) pairs",
-                             help="(state, action) pairs per forward pass.")
-    seed: int = option(0, seed=True, help="Seed of the action draws.")
-    truncation_tail: str = option(DEFAULT_TAIL, choices=TAIL_METHODS, help="policy-regret's KL after a time limit.")
-    tail_window: int | None = option(None, positive=True, hint="pass a number of steps, e.g. 100, or leave it out",
-                                     help="Steps the bootstrap tail averages.")
-    kl_log_std_min: float | None = option(None, low=KL_LOG_STD_RANGE[0], high=KL_LOG_STD_RANGE[1],
-                                          hint="pass a log-std such as -5 (CPL's actor bound), or none for no floor",
-                                          help="Floor on the log-std inside the KL.")
-
-    def check_rules(self) -> None:
-        """A tail window only with the ``bootstrap`` tail."""
-        check_tail(self.truncation_tail, self.tail_window, self.gamma, used=False)
-
-
-def check_critic_memory(critic: CriticConfig, obs_dim: int = 1, act_dim: int = 1, hidden: tuple[int, ...] = ()) -> None:
-    """Refuse a critic pass whose batches would not fit in the memory available now (before any allocation).
-
-    The defaults (1-dim spaces, no hidden layer) give a lower bound that needs no oracle
-    (:func:`critic_pass_bytes`); with the oracle's sizes it is the pass's own estimate.
-    """
-    check_memory(f"the critic pass with --value-samples {critic.value_samples}, kl_samples {critic.kl_samples} and "
-                 f"--batch-size {critic.batch_size}", critic_pass_bytes(critic, obs_dim, act_dim, hidden),
-                 "pass a smaller --value-samples (CPL uses 64) or --batch-size")
-
-
-@dataclasses.dataclass
-class PassStats:
-    """What the critic pass did: distinct states, (state, action) critic evaluations, seconds.
-
-    ``mc_*``: mc-advantage's Monte-Carlo pass (distinct states rolled out from, env steps, seconds).
-    """
-
-    value_states: int = 0
-    critic_pairs: int = 0
-    kl_states: int = 0
-    critic_seconds: float = 0.0
-    kl_seconds: float = 0.0
-    kl_clamped_states: int = 0
-    mc_states: int = 0
-    mc_env_steps: int = 0
-    mc_seconds: float = 0.0
-
-
-@dataclasses.dataclass
-class StepEstimates:
-    """Per-step oracle quantities, (T,) float64; 0 where ``has_value`` / ``has_kl`` is false.
-
-    ``q`` = Q(s_t, a_t) of the recorded action; ``v``/``v_var`` = V(s_t) and the variance of
-    that N-sample mean; ``v_soft``/``v_soft_var`` likewise for V_soft; ``kl`` = KL(β ‖ π*)(s_t)
-    with the config's log-std floor; ``kl_unbounded`` the same KL without it and
-    ``kl_clamped (T,) bool`` the steps where the floor changed a log-std (``None`` without a floor).
-    """
-
-    q: np.ndarray
-    v: np.ndarray
-    v_var: np.ndarray
-    v_soft: np.ndarray
-    v_soft_var: np.ndarray
-    kl: np.ndarray
-    has_value: np.ndarray
-    has_kl: np.ndarray
-    stats: PassStats
-    kl_unbounded: np.ndarray | None = None
-    kl_clamped: np.ndarray | None = None
+# The pass's settings and its outputs live in torch-free modules (a config is built at `pplkit label --help`);
+# re-exported here, where they were first defined.
+from pplkit.label.critic_config import KL_LOG_STD_RANGE as KL_LOG_STD_RANGE
+from pplkit.label.critic_config import Q_REDUCTIONS as Q_REDUCTIONS
+from pplkit.label.critic_config import CriticConfig as CriticConfig
+from pplkit.label.critic_config import check_critic_memory as check_critic_memory
+from pplkit.label.critic_config import critic_pass_bytes as critic_pass_bytes
+from pplkit.label.step_estimates import PassStats as PassStats
+from pplkit.label.step_estimates import ProgressFn as ProgressFn
+from pplkit.label.step_estimates import StepEstimates as StepEstimates
+from pplkit.label.step_noise import STREAM_KL, STREAM_VALUE_ACTIONS, StepNoise
 
 
 def value_batch_states(config: CriticConfig) -> int:
     """States per batch of :func:`evaluate_values`: ``batch_size`` pairs over N + 1 actions each."""
     return max(1, config.batch_size // (config.value_samples + 1))
-
-
-def critic_pass_bytes(config: CriticConfig, obs_dim: int = 1, act_dim: int = 1, hidden: tuple[int, ...] = ()) -> int:
-    """About the most memory one batch of the critic pass holds, in bytes (checked before the pass).
-
-    The noise of a batch: :class:`StepNoise` keeps up to 4 pages of ``NOISE_PAGE_STEPS × S ×
-    act_dim`` float32 draws (S = the larger of N and M) and gathers the batch's rows from
-    them; the critics' activations: ``max(batch_size, S + 1)`` (state, action) rows (a batch
-    holds at least one state's S + 1 actions), each with its input and about four buffers as
-    wide as the widest of the ``hidden`` layers (:class:`Workspace` reuses them), float32. With the defaults (1, 1, ()) it is a
-    lower bound that needs no oracle: ``--value-samples 1e9`` is refused before one is loaded.
-    """
-    samples = max(int(config.value_samples), int(config.kl_samples))
-    per_batch = max(1, int(config.batch_size) // (samples + 1))
-    noise = (4 * NOISE_PAGE_STEPS + 2 * per_batch) * samples * int(act_dim) * 4
-    rows = max(int(config.batch_size), samples + 1)
-    widest = max((int(h) for h in hidden), default=0)
-    activations = rows * (int(obs_dim) + int(act_dim) + 4 * widest + 4) * 4
-    return noise + activations
 
 
 def kl_batch_states(config: CriticConfig) -> int:
@@ -425,9 +311,9 @@ def evaluate_kl_pair(
                     floored = free if not clamped.any() else (log_beta - _oracle_log_prob_flat(m, ls_f, a).numpy()).mean(axis=1)
                 elif kind == "random":
                     a = 2.0 * uniform.draw(rows) - 1.0
-                    log_beta = uniform_log_prob(act_dim)
-                    free = (log_beta - _oracle_log_prob_flat(m, ls, a).numpy()).mean(axis=1)
-                    floored = free if not clamped.any() else (log_beta - _oracle_log_prob_flat(m, ls_f, a).numpy()).mean(axis=1)
+                    log_uniform = uniform_log_prob(act_dim)  # a constant density, one float
+                    free = (log_uniform - _oracle_log_prob_flat(m, ls, a).numpy()).mean(axis=1)
+                    floored = free if not clamped.any() else (log_uniform - _oracle_log_prob_flat(m, ls_f, a).numpy()).mean(axis=1)
                 else:
                     raise PplkitError(
                         f"policy-regret needs KL(β ‖ π*), but policy {rollouts.policies[row].id!r} is {kind} (no density)",

@@ -55,6 +55,7 @@ def estimate_steps(
             q, v, v_var, vs, vs_var = evaluate_values(model, alpha, rollouts.observations, unit_actions, rows, config, progress,
                                                       noise_keys=noise_keys)
         else:
+            assert shared is not None  # built above whenever an executor is given
             q, v, v_var, vs, vs_var = _values_on(executor, shared, alpha, unit_actions, rows, config, progress)
         for name, values in (("q", q), ("v", v), ("v_var", v_var), ("v_soft", vs), ("v_soft_var", vs_var)):
             getattr(est, name)[rows] = values
@@ -65,8 +66,11 @@ def estimate_steps(
     if kl_steps is not None and kl_steps.any():
         rows = np.nonzero(kl_steps)[0]
         t0 = time.perf_counter()
-        pair = (evaluate_kl_pair(model, rollouts, rows, config, noise_keys=noise_keys) if executor is None
-                else _kl_on(executor, shared, rows, config))
+        if executor is None:
+            pair = evaluate_kl_pair(model, rollouts, rows, config, noise_keys=noise_keys)
+        else:
+            assert shared is not None  # built above whenever an executor is given
+            pair = _kl_on(executor, shared, rows, config)
         est.kl[rows] = pair[0]
         est.has_kl[rows] = True
         est.stats.kl_states = len(rows)

@@ -21,9 +21,10 @@ from typing import Any
 import numpy as np
 
 from pplkit.errors import PplkitError
-from pplkit.label.critic import KL_LOG_STD_RANGE, PassStats
+from pplkit.label.critic_config import KL_LOG_STD_RANGE
 from pplkit.label.preferences import LabelModelConfig, PairLabels, label_pairs
 from pplkit.label.scores import SegmentScores
+from pplkit.label.step_estimates import PassStats
 
 # CPL's actor bounds its log-std to [−5, 2] (SB3's to [−20, 2]): the default floor.
 DEFAULT_KL_LOG_STD_MIN = -5.0

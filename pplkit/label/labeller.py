@@ -43,7 +43,6 @@ from pplkit._version import __version__
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor
 from pplkit.label.config import LabelConfig
-from pplkit.label.critic import PassStats, ProgressFn
 from pplkit.label.discounting import WindowWeights
 from pplkit.label.kl_bound import bound_report
 from pplkit.label.monte_carlo import STREAM_ROLLOUTS, check_restorable
@@ -53,6 +52,7 @@ from pplkit.label.preferences import LabelModelConfig, PairLabels, flip_probabil
 from pplkit.label.ranked_lists import STREAM_RANKED_LISTS, RankedLists, list_labels, scripted_lists
 from pplkit.label.scores import SegmentScores, compute_scores
 from pplkit.label.segments import MAX_DENSE_PAIRS, Segments, make_pairs, sample_segments
+from pplkit.label.step_estimates import PassStats, ProgressFn
 from pplkit.label.step_noise import NOISE_PAGE_STEPS, STREAM_KL, STREAM_VALUE_ACTIONS
 from pplkit.label.truncation import describe as describe_tail
 from pplkit.storage.atomic import claim_output
@@ -278,7 +278,7 @@ def _provenance(config: LabelConfig, rollouts: Rollouts, oracle: OracleLike | No
         "oracle": None if (oracle is None or not uses_oracle) else {
             "id": str(oracle.id), "sha256": str(oracle.sha256), "path": str(oracle.path), "alpha": float(oracle.alpha),
             # a refit oracle's record (pplkit oracle refit: parent, rollouts, steps, TD errors); absent otherwise
-            **({"refit": oracle.refit} if getattr(oracle, "refit", None) else {}),
+            **({"refit": refit} if (refit := getattr(oracle, "refit", None)) else {}),
         },
         "config": config.to_dict(),
         "segments": {

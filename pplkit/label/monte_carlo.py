@@ -46,14 +46,16 @@ import hashlib
 import math
 import time
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
-import gymnasium as gym
 import numpy as np
 
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor, Unit
 from pplkit.storage.views import gather
+
+if TYPE_CHECKING:  # annotations; _unlimited imports it to run: LabelConfig needs this module's settings without gymnasium
+    import gymnasium as gym
 
 STREAM_ROLLOUTS = 7  # the rollouts' action noise, SeedSequence([seed, 7, state key, rollout])
 STREAM_PAIRS = 8  # pplkit audit's pair sample
@@ -90,7 +92,7 @@ class ActorWeights:
         actor = NumpyActor.from_sb3(model.actor)
         if actor is None:
             return None
-        names = {_relu: "relu", _tanh: "tanh", None: ""}
+        names: dict[Callable[[np.ndarray], np.ndarray] | None, str] = {_relu: "relu", _tanh: "tanh", None: ""}
         hidden = tuple((w, b, names[a]) for w, b, a in actor.hidden)
         return cls(hidden, actor.heads[0], actor.heads[1], actor.log_std_bounds)
 
@@ -181,6 +183,8 @@ _ENV_CACHE: dict[str, list[gym.Env]] = {}
 
 def _unlimited(env: gym.Env) -> gym.Env:
     """``env`` with its time limits lifted (TimeLimit and Meta-World's path length)."""
+    import gymnasium as gym
+
     e: Any = env
     while isinstance(e, gym.Wrapper):
         if isinstance(e, gym.wrappers.TimeLimit):
@@ -265,7 +269,7 @@ def run_value_job(job: ValueJob) -> dict[str, np.ndarray]:
             log_pi = (np.sum(-0.5 * eps.astype(np.float64) ** 2 - log_std - 0.5 * _LOG_2PI, axis=1)
                       - np.sum(np.log(1.0 - a.astype(np.float64) ** 2 + 1e-6), axis=1))
             env_a = a if unit_box else low + 0.5 * (a + 1.0) * (high - low)
-            for i in np.flatnonzero(alive):
+            for i in np.flatnonzero(alive).tolist():
                 nxt, reward, terminated, _truncated, _info = envs[i].step(env_a[i])
                 env_steps += 1
                 g[i] += weight * float(reward)
@@ -281,7 +285,7 @@ def run_value_job(job: ValueJob) -> dict[str, np.ndarray]:
             discount[r, k] = gamma ** H if alive[i] else 0.0
             final_obs[r, k] = obs[i]
     return {"keys": np.asarray(job.keys, np.int64), "hard": hard, "soft": soft, "discount": discount,
-            "final_obs": final_obs, "restore_error": restore_error, "env_steps": np.int64(env_steps)}
+            "final_obs": final_obs, "restore_error": restore_error, "env_steps": np.asarray(env_steps, dtype=np.int64)}
 
 
 UNIT_EXPECTED: dict[str, tuple[tuple[int, ...] | None, str]] = {

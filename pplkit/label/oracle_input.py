@@ -20,7 +20,7 @@ import torch
 
 from pplkit.errors import PplkitError
 from pplkit.label.config import LabelConfig
-from pplkit.label.critic import check_critic_memory
+from pplkit.label.critic_config import check_critic_memory
 
 ORACLE_HINT = "pass --oracle ZOO_DIR_OR_ZIP, or use --score reward"
 
@@ -79,6 +79,7 @@ def load_label_oracle(config: LabelConfig, path: str | Path | None, oracle_polic
         return None
     from pplkit.oracle.zoo_models import load_oracle
 
+    assert path is not None  # require_oracle raised above where the scores read the critic and no path is given
     return load_oracle(path, key=oracle_policy)
 
 

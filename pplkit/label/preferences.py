@@ -44,7 +44,6 @@ import math
 from typing import Any
 
 import numpy as np
-import torch
 
 from pplkit.errors import PplkitError
 from pplkit.options import CheckedConfig, option
@@ -229,6 +228,8 @@ def flip_probability(delta: np.ndarray, variance: np.ndarray) -> np.ndarray:
     ``delta (M,)`` estimated S_a − S_b, ``variance (M,)`` its Monte-Carlo variance. Zero noise
     gives 0; ΔS = 0 with noise gives 0.5.
     """
+    import torch  # here, not at the top: LabelConfig (built at `pplkit label --help`) needs this module without torch
+
     delta = np.asarray(delta, dtype=np.float64)
     sd = np.sqrt(np.maximum(np.asarray(variance, dtype=np.float64), 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -64,7 +64,7 @@ def insert(groups: list[list[int]], item: int, compare: Compare) -> int:
     return made
 
 
-def build_list(items: Sequence[int], compare: Compare) -> tuple[list[list[int]], int]:
+def build_list(items: Iterable[int], compare: Compare) -> tuple[list[list[int]], int]:
     """A ranked list of ``items`` inserted in the given order; (groups best first, comparisons made)."""
     groups: list[list[int]] = []
     made = 0

@@ -98,10 +98,10 @@ import numpy as np
 
 from pplkit.errors import PplkitError
 from pplkit.executor import Executor
-from pplkit.label.critic import CriticConfig, PassStats, ProgressFn, StepEstimates
-from pplkit.label.critic_pass import estimate_steps
+from pplkit.label.critic_config import CriticConfig
 from pplkit.label.discounting import EpisodeLayout, WindowWeights, future_kl, tail_kl, window_sums
 from pplkit.label.segments import Segments, covered_steps
+from pplkit.label.step_estimates import PassStats, ProgressFn, StepEstimates
 from pplkit.label.truncation import DEFAULT_TAIL, tail_rows, tail_values, window_of
 
 if TYPE_CHECKING:
@@ -565,6 +565,10 @@ def compute_scores(
             if ks is not None:
                 kl_mask |= ks
         if value_mask.any() or kl_mask.any():
+            # the pass runs on torch: imported here, so that the score models' table (read by
+            # LabelConfig at `pplkit label --help`) imports no torch
+            from pplkit.label.critic_pass import estimate_steps
+
             estimates = estimate_steps(model, alpha, rollouts, value_mask, kl_mask, config, progress, executor, noise_keys)
             stats = estimates.stats
         if plan is not None:

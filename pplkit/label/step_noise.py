@@ -9,8 +9,12 @@ machine, and a per-segment recomputation reproduces the pass bit for bit.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # torch is imported where draws are made: the critic's settings read NOISE_PAGE_STEPS without it
+    import torch
 
 # Random-stream ids under the user's seed (numpy SeedSequence([seed, stream, page])).
 STREAM_VALUE_ACTIONS = 2
@@ -39,6 +43,8 @@ class StepNoise:
         self._cache: dict[int, torch.Tensor] = {}
 
     def _page(self, page: int) -> torch.Tensor:
+        import torch
+
         cached = self._cache.get(page)
         if cached is not None:
             return cached
@@ -53,6 +59,8 @@ class StepNoise:
 
     def draw(self, steps: np.ndarray) -> torch.Tensor:
         """Draws for step rows ``steps (n,)``: (n, samples, act_dim) float32 (of ``keys[steps]`` when keyed)."""
+        import torch
+
         steps = np.asarray(steps, dtype=np.int64)
         if self.keys is not None:
             steps = self.keys[steps]

@@ -1,4 +1,4 @@
-"""The config of ``pplkit oracle train``: :class:`TrainConfig`, checked once, and how the command line and a TOML file make one.
+"""The configs of ``pplkit oracle``: :class:`TrainConfig` (train) with how the command line and a TOML file make one; :class:`EvalConfig`.
 
 :class:`TrainConfig` declares every option with its range (:func:`pplkit.options.option`)
 and checks, when built, first the ranges and then its cross-field rules
@@ -6,6 +6,11 @@ and checks, when built, first the ranges and then its cross-field rules
 the options, optionally under ``[oracle]``); :func:`train_options` lays the command line's
 options over it. The config's JSON form (:meth:`TrainConfig.to_dict`) is what ``run.json``
 and ``zoo.json`` store, and :meth:`TrainConfig.from_dict` reads it back on ``--resume``.
+
+Nothing here imports torch, Stable-Baselines3 or gymnasium: ``pplkit oracle … --help`` lists
+these options without loading them (the runs that need them import them where they start).
+``EvalConfig`` is re-exported by :mod:`pplkit.oracle.evaluate`; ``pplkit oracle refit``'s
+:class:`pplkit.oracle.refit.RefitConfig` sits in a module that is torch-free too.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from pplkit.errors import PplkitError
 from pplkit.options import CheckedConfig, option, options_from_mapping
 from pplkit.oracle.demos import DEFAULT_DEMO_NOISE, DEFAULT_DEMO_SHARE, DEMO_BC_LOSSES, parse_demos, scripted_policy
 from pplkit.oracle.milestones import parse_milestones
+from pplkit.sizes import check_memory
 
 DEFAULT_HELDOUT_EPISODES = 400  # ±0.025 (one s.e.) at a 50% rate: a ±0.05 target is then a 2-s.e. test
 DEFAULT_SUCCESS_MILESTONES = (0.2, 0.5, 1.0)
@@ -267,7 +273,6 @@ def train_options(given: dict[str, Any], config_file: Path | None = None, *, res
 def _check_buffer_fits(config: TrainConfig, desc: EnvDescription) -> None:
     """Refuse a replay buffer that cannot fit in memory (SB3 allocates it whole, then fills it)."""
     from pplkit.oracle.checkpoint import Architecture, env_spaces
-    from pplkit.sizes import check_memory
 
     capacity = config.effective_buffer_size()
     if capacity <= 100_000 and max(config.net) <= 4096:  # at most a few hundred MB: not worth building an env
@@ -281,3 +286,21 @@ def _check_buffer_fits(config: TrainConfig, desc: EnvDescription) -> None:
     params = Architecture(pi=config.net, qf=config.net).parameter_count(obs_dim, act_dim)
     check_memory(f"a SAC of --net {','.join(map(str, config.net))} ({params:,} weights)", 16.0 * params,
                  "pass smaller layer sizes, e.g. --net 256,256")
+
+
+# returns (float64), lengths (int64) and successes (bool) of each episode (pplkit.episodes.run_episodes)
+EVAL_BYTES_PER_EPISODE = 17
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig(CheckedConfig):
+    """The numbers of ``pplkit oracle eval``, with their ranges (the command line's option schema), checked when built."""
+
+    episodes: int = option(20, positive=True, hint="pass a number ≥ 1", help="Episodes per policy.")
+    seed: int = option(0, seed=True, help="Seed of the evaluation envs and action noise.")
+    max_episode_steps: int | None = option(None, positive=True, hint="pass a number of steps ≥ 1",
+                                           help="Episode time limit (default: the zoo's).")
+
+    def check_rules(self) -> None:
+        """Refuse a count of episodes whose results would not fit in memory (the ranges are checked before)."""
+        check_memory(f"--episodes {self.episodes}", self.episodes * EVAL_BYTES_PER_EPISODE, "pass fewer --episodes, e.g. 20")

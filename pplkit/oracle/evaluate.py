@@ -27,8 +27,10 @@ import torch
 from pplkit.distributions import squashed_sample
 from pplkit.envs import EnvDescription, has_success_signal, make_env
 from pplkit.episodes import run_episodes
-from pplkit.options import CheckedConfig, option
-from pplkit.sizes import check_memory
+
+# The command's settings live with the oracle's other configs (torch-free, read at `pplkit oracle eval --help`).
+from pplkit.oracle.config import EVAL_BYTES_PER_EPISODE as EVAL_BYTES_PER_EPISODE
+from pplkit.oracle.config import EvalConfig as EvalConfig
 
 MAX_POOL_ENVS = 10  # Meta-World envs cost ~0.6 s each to build; 10 in lockstep amortise the forward
 
@@ -184,24 +186,6 @@ def _act(policy: Any, obs: np.ndarray, deterministic: bool, gen: torch.Generator
         eps = torch.randn(mean.shape, generator=gen, dtype=mean.dtype)
         squashed = squashed_sample(mean, log_std, eps)
     return policy.unscale_action(squashed.numpy().astype(np.float64))
-
-
-# returns (float64), lengths (int64) and successes (bool) of each episode (pplkit.episodes.run_episodes)
-EVAL_BYTES_PER_EPISODE = 17
-
-
-@dataclasses.dataclass(frozen=True)
-class EvalConfig(CheckedConfig):
-    """The numbers of ``pplkit oracle eval``, with their ranges (the command line's option schema), checked when built."""
-
-    episodes: int = option(20, positive=True, hint="pass a number ≥ 1", help="Episodes per policy.")
-    seed: int = option(0, seed=True, help="Seed of the evaluation envs and action noise.")
-    max_episode_steps: int | None = option(None, positive=True, hint="pass a number of steps ≥ 1",
-                                           help="Episode time limit (default: the zoo's).")
-
-    def check_rules(self) -> None:
-        """Refuse a count of episodes whose results would not fit in memory (the ranges are checked before)."""
-        check_memory(f"--episodes {self.episodes}", self.episodes * EVAL_BYTES_PER_EPISODE, "pass fewer --episodes, e.g. 20")
 
 
 def evaluate_model(

@@ -29,9 +29,9 @@ import numpy as np
 from pplkit.envs import EnvDescription
 from pplkit.errors import PplkitError
 from pplkit.label.config import LabelConfig
-from pplkit.label.critic import PassStats
 from pplkit.label.labeller import LabelledPairs, label_segments
 from pplkit.label.oracle_input import OracleLike, load_label_oracle, require_oracle
+from pplkit.label.step_estimates import PassStats
 from pplkit.storage.labels import PolicyLabels
 from pplkit.teacher.queries import SegmentPairs
 
