@@ -191,7 +191,7 @@ def make_metaworld_env(
     except TypeError as exc:
         raise PplkitError(f"bad keyword argument for Meta-World task {task!r}: {exc}") from exc
     # one task name gives one env (a list of names would give a vector env)
-    return cast("gym.Env", env)
+    return cast("gym.Env", env)  # a string: gymnasium is imported under TYPE_CHECKING only
 
 
 def make_env(
