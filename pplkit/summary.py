@@ -7,7 +7,6 @@ label stage made a cycle).
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ import numpy as np
 from pplkit.label.analysis import analyze_labels
 from pplkit.storage.h5 import open_h5, read_attr
 from pplkit.storage.images import read_frames
+from pplkit.storage.safe_open import json_object_attr
 
 
 def summarize_file(path: Path | str) -> dict[str, Any]:
@@ -32,7 +32,7 @@ def summarize_file(path: Path | str) -> dict[str, Any]:
     if kind == "dataset":  # the returns a normalized score is measured against (pplkit export, docs/EXPORT.md)
         with open_h5(path) as f:
             ref = read_attr(f, "reference_scores")
-        summary["reference_scores"] = json.loads(ref) if isinstance(ref, str) else None
+        summary["reference_scores"] = json_object_attr({"reference_scores": ref}, "reference_scores", path)
     if kind in ("rollouts", "dataset"):
         rollouts = read_rollouts(path, lazy=True)  # the steps stay on disk: only shapes and episode tables are read
         summary["rollouts"] = summarize_rollouts(rollouts)

@@ -19,10 +19,11 @@ from typing import Any
 import numpy as np
 
 from pplkit.errors import DatasetFileError, PplkitError
-from pplkit.storage.h5 import json_attr, open_h5, read_arrays, read_attr
+from pplkit.storage.h5 import open_h5, read_arrays, read_attr
 from pplkit.storage.integrity import checked_content_sha256
 from pplkit.storage.labels import Labels, read_labels
 from pplkit.storage.rollouts import Rollouts, read_checked_rollouts, read_rollouts
+from pplkit.storage.safe_open import json_object_attr
 from pplkit.storage.views import close_views, gather
 
 
@@ -178,9 +179,7 @@ def load_source(path: Path | str, rollouts: Path | str | None = None, *, lazy: b
         r = read_rollouts(path, lazy=lazy)
         lb = read_labels(path)
         check_match(r, lb, path, path)
-        ref = json_attr({"reference_scores": ref_text}, "reference_scores", path, required=False)
-        if ref is not None and not isinstance(ref, dict):
-            raise DatasetFileError(f"{path}: attribute 'reference_scores' is not a JSON object", "the file is damaged")
+        ref = json_object_attr({"reference_scores": ref_text}, "reference_scores", path)
         return ExportSource(r, lb, path, path, labels_sha, labels_sha, ref)
     if kind != "labels":
         raise DatasetFileError(f"{path} is a {kind} file", "pass a labels file (pplkit label) or a dataset file")

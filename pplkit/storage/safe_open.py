@@ -224,6 +224,15 @@ def json_attr(attrs: Mapping[str, Any], key: str, path: Path | str, *, required:
         raise DatasetFileError(f"{path}: attribute {key!r} is not valid JSON") from exc
 
 
+def json_object_attr(attrs: Mapping[str, Any], key: str, path: Path | str) -> dict[str, Any] | None:
+    """Optional root attribute ``key`` holding a JSON object (``reference_scores``): the object, or
+    ``None`` if absent; any other JSON value, or text that is not JSON, is a damaged file."""
+    value = json_attr(attrs, key, path, required=False)
+    if value is not None and not isinstance(value, dict):
+        raise DatasetFileError(f"{path}: attribute {key!r} is not a JSON object", "the file is damaged")
+    return value
+
+
 def check_dtype(ds: h5py.Dataset, name: str, expected: str, path: Path | str) -> None:
     """Raise if a stored dataset's dtype is not the schema's."""
     if expected == "str":
