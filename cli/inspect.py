@@ -66,8 +66,9 @@ def _reference_line(ref: dict[str, Any] | None) -> str:
             return f"{name} —"
         where = "recorded at export" if r.get("source") == "env" else "from the rollouts"
         return f"{name} {_fmt(r.get('return_mean'), 2)} ({where})"
-    return (f"reference scores (mean return of {ref.get('num_episodes')} episodes each; normalized = 100 × (return − "
-            f"random) / (oracle − random)): {role('random')}, {role('oracle')}")
+    # one short line each, so that every figure stays on one line at 80 columns
+    return (f"reference scores (mean return of {ref.get('num_episodes')} episodes each):\n  {role('random')}\n"
+            f"  {role('oracle')}\n  normalized score = 100 × (return − random) / (oracle − random)")
 
 
 def info(
@@ -105,8 +106,10 @@ def info(
         # then the checkpoints the policies are (their own success, measured when the zoo was made).
         t = Table(title="episodes per behaviour policy")
         t.add_column("policy", no_wrap=True)
-        for col in ("kind", "episodes", "steps", "success in data", "mean return"):
+        for col in ("kind", "episodes", "steps"):
             t.add_column(col)
+        t.add_column("success in data", no_wrap=True)
+        t.add_column("mean return")
         for p in r["policies"]:
             t.add_row(p["id"], p["kind"], str(p["episodes"]), str(p["steps"]), _fmt(p["success_rate"], 2),
                       _fmt(p["mean_return"], 1))

@@ -70,9 +70,12 @@ def test_export_says_it_records_reference_episodes_and_info_shows_them(files, tm
         ref = json.loads(f.attrs["reference_scores"])
     info = runner.invoke(app, ["info", str(out)], env={"COLUMNS": "300"})
     assert info.exit_code == 0, info.output
-    line = next(x for x in info.output.splitlines() if x.startswith("reference scores"))
-    assert f"random {ref['random']['return_mean']:.2f} (recorded at export)" in line
-    assert f"oracle {ref['oracle']['return_mean']:.2f} (recorded at export)" in line and "of 2 episodes each" in line
+    lines = info.output.splitlines()
+    at = next(i for i, x in enumerate(lines) if x.startswith("reference scores"))
+    assert "of 2 episodes each" in lines[at]  # then one line per reference, each whole
+    shown = [x.strip() for x in lines[at + 1:]]
+    assert f"random {ref['random']['return_mean']:.2f} (recorded at export)" in shown
+    assert f"oracle {ref['oracle']['return_mean']:.2f} (recorded at export)" in shown
 
 
 def test_export_from_the_rollouts_own_reference_episodes_says_nothing_was_recorded(files, tmp_path):

@@ -254,6 +254,9 @@ MEMORY_CODE = textwrap.dedent("""
     torch.set_num_threads(1)
     from pplkit.label.labeller import LabelConfig, label_rollouts
     config = LabelConfig(scores=("reward",), segments=200, segment_length=16, seed=0)
+    # A first labelling imports what pplkit imports lazily (gymnasium, SB3, rich: the CLI's --help
+    # must not load them); their module objects are not the labelling's memory, so it runs untraced.
+    label_rollouts(config, Path(sys.argv[1]), None, Path(sys.argv[2] + ".warm.h5"))
     tracemalloc.start()
     label_rollouts(config, Path(sys.argv[1]), None, Path(sys.argv[2]))
     print(tracemalloc.get_traced_memory()[1])
