@@ -91,7 +91,8 @@ def _complete(out: Path, command: str) -> bool:
     return out.is_file()
 
 
-@pytest.mark.parametrize("point", POINTS)
+# One point runs in the fast lane; every point, each a real `pplkit label` process, in the slow one.
+@pytest.mark.parametrize("point", [p if p == "claim" else pytest.param(p, marks=pytest.mark.slow) for p in POINTS])
 def test_ctrl_c_in_label_at_every_point(inputs, tmp_path, point):
     out = tmp_path / "labels.h5"
     line = _assert_interrupted(_run(_argv("label", inputs, out), point))
@@ -160,6 +161,7 @@ def test_ctrl_c_from_outside_at_a_random_moment_of_label(inputs, tmp_path):
         assert _half_written(tmp_path) == []
 
 
+@pytest.mark.slow  # a real process, interrupted as its script shuts down
 def test_ctrl_c_right_after_label_printed_its_result_is_not_a_kill(inputs, tmp_path):
     """The known case: a SIGINT as the installed script prints its last table (then shuts down) exited by the signal."""
     script = Path(sys.executable).with_name("pplkit")

@@ -26,7 +26,11 @@ def _record(env, spec, seed, steps, rng):
     return rows
 
 
-@pytest.mark.parametrize("env_id", ["button-press-v3", "drawer-open-v3", "HalfCheetah-v5"])
+METAWORLD_SLOW = pytest.mark.slow  # Meta-World envs take seconds to build; Gymnasium's MuJoCo task runs in the fast lane
+
+
+@pytest.mark.parametrize("env_id", [pytest.param("button-press-v3", marks=METAWORLD_SLOW),
+                                    pytest.param("drawer-open-v3", marks=METAWORLD_SLOW), "HalfCheetah-v5"])
 def test_a_restored_step_repeats_the_recorded_one_bit_for_bit(env_id):
     desc = describe_env(env_id, seed=0, max_episode_steps=150)
     env = make_env(desc)
@@ -66,7 +70,7 @@ def test_classic_control_envs_have_no_simulator_state():
     assert sim_state_spec(make_env(describe_env("Pendulum-v1", seed=0))) is None
 
 
-@pytest.mark.parametrize("env_id", ["button-press-v3", "HalfCheetah-v5"])
+@pytest.mark.parametrize("env_id", [pytest.param("button-press-v3", marks=METAWORLD_SLOW), "HalfCheetah-v5"])
 def test_recorded_files_restore_any_step(env_id, tmp_path):
     from pplkit.record import RecordConfig, random_behaviour, record_rollouts, scripted_behaviour
     from pplkit.storage.rollouts import read_rollouts
