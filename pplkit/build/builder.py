@@ -136,8 +136,10 @@ def _default_folder(recipe: Recipe) -> Path:
 
 
 # What a build replaces in its output folder (a trained zoo/ only when the recipe names none).
-BUILD_OUTPUTS = (BUILD_FILE, "rollouts.h5", REFIT_DIR, "labels.h5", "images.h5", "dataset.h5", "dataset.cpl.npz",
-                 "dataset.pt.npz", "dataset.pt_pt_labels", "minari")
+# Where each export format writes in OUT, and every name a build writes there (PT's label folder beside its npz).
+EXPORT_TARGETS = {"hdf5": "dataset.h5", "cpl": "dataset.cpl.npz", "pt": "dataset.pt.npz", "minari": "minari"}
+BUILD_OUTPUTS = (BUILD_FILE, "rollouts.h5", REFIT_DIR, "labels.h5", "images.h5", *EXPORT_TARGETS.values(),
+                 "dataset.pt_pt_labels")
 
 
 def check_build_output(recipe: Recipe, out: Path) -> None:
@@ -421,9 +423,6 @@ def _images_stage(b: _Build) -> None:
     made = b.runner.run("images", key, lambda: {"images.h5": content_checksum(images_path) or ""}, render_images)
     b.files["images"] = images_path
     b.sums["images.h5"] = _required(made["images.h5"], "images file", images_path, "images")
-
-
-EXPORT_TARGETS = {"hdf5": "dataset.h5", "cpl": "dataset.cpl.npz", "pt": "dataset.pt.npz", "minari": "minari"}
 
 
 def _export_stage(b: _Build) -> None:
