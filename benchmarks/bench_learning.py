@@ -38,9 +38,12 @@ is a filesystem the workers share (elsewhere it starts over on another node, as 
 
 **Datasets.** A unit reads its dataset by path (on a cluster: a filesystem every node sees).
 ``--dataset-dir DIR`` takes them from ``DIR/TASK-KIND/dataset.h5`` (or ``DIR/TASK-KIND.h5``);
-otherwise each dataset a missing unit needs is built once, before the units run, with
-``pplkit build TASK-KIND --out OUT/datasets/TASK-KIND`` (which itself skips stages that are up
-to date; a dataset whose ``dataset.h5`` and ``build.json`` are there is not rebuilt).
+otherwise every dataset of the selection is brought up to date before the units run, with
+``pplkit build TASK-KIND --out OUT/datasets/TASK-KIND`` (which skips the stages whose inputs —
+recipe, the oracle's zoo.json — are unchanged: seconds when nothing changed). A unit's result
+records its dataset's ``content_sha256`` and is used only while the dataset still has it: when a
+zoo is retrained and its datasets rebuilt, the units trained on the old ones run again (and a
+run folder trained on the old one is started over, not resumed: examples/common.py).
 
 **Protocols.** ``--protocol cpu`` (default) or ``paper`` — the table ``PROTOCOLS`` of
 examples/common.py — with ``--steps``, ``--batch``, ``--bc-steps``, ``--reward-steps``,
@@ -190,7 +193,8 @@ def run_unit(spec: dict[str, Any]) -> dict[str, Any]:
     out = Path(spec["run_dir"])
     cmd = example_command(spec, out)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    base = {k: spec[k] for k in ("key", "task", "kind", "method", "seed", "protocol", "config", "dataset")}
+    base = {k: spec[k] for k in ("key", "task", "kind", "method", "seed", "protocol", "config", "dataset",
+                                 "dataset_sha256")}
     base.update(host=platform.node(), version=UNIT_VERSION)
     out.mkdir(parents=True, exist_ok=True)
     try:
@@ -223,8 +227,9 @@ def run_unit(spec: dict[str, Any]) -> dict[str, Any]:
     return {**base, "complete": True, "curve": curve, "final": final, "timing": timing}
 
 
-def read_unit(path: Path, config: dict[str, int] | None = None) -> dict[str, Any] | None:
-    """A finished unit's result, or ``None`` if the file is missing, half-written, incomplete or of another config."""
+def read_unit(path: Path, config: dict[str, int] | None = None, dataset_sha256: str | None = None) -> dict[str, Any] | None:
+    """A finished unit's result, or ``None`` if the file is missing, half-written, incomplete, of another config
+    or (``dataset_sha256`` given) trained on another content of its dataset."""
     try:
         result = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -233,7 +238,22 @@ def read_unit(path: Path, config: dict[str, int] | None = None) -> dict[str, Any
         return None
     if config is not None and result.get("config") != config:
         return None
+    if dataset_sha256 is not None and result.get("dataset_sha256") != dataset_sha256:
+        return None
     return result
+
+
+def dataset_sha256(path: Path) -> str | None:
+    """The ``content_sha256`` attribute of a dataset file (what its units were trained on); ``None`` if the file is
+    not there or not readable (a report of units whose dataset was deleted: their results are taken as they are)."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            value = f.attrs.get("content_sha256")
+    except OSError:
+        return None
+    return value.decode() if isinstance(value, bytes) else (str(value) if value is not None else None)
 
 
 def write_unit(path: Path, result: dict[str, Any]) -> None:
@@ -262,11 +282,10 @@ def dataset_path(task: str, kind: str, args: argparse.Namespace) -> Path:
 
 
 def build_dataset(name: str, path: Path) -> None:
-    """``pplkit build NAME --out FOLDER`` unless its dataset.h5 and build.json are there."""
+    """``pplkit build NAME --out FOLDER``: builds the dataset, or brings it up to date (a retrained zoo), or finds
+    every stage up to date and writes nothing (a few seconds)."""
     from pplkit.errors import PplkitError
 
-    if path.is_file() and (path.parent / "build.json").is_file():
-        return
     pplkit = Path(sys.executable).with_name("pplkit")
     cmd = [str(pplkit) if pplkit.exists() else "pplkit", "build", name, "--out", str(path.parent)]
     print(f"building {name}: {' '.join(cmd)}", flush=True)
@@ -302,10 +321,19 @@ def collect(units: list[dict[str, Any]], out: Path) -> dict[tuple[str, str, str]
     """The finished results of ``units`` by (task, kind, method), in seed order."""
     cells: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for spec in units:
-        result = read_unit(out / "units" / f"{spec['key']}.json", spec["config"])
+        result = read_unit(out / "units" / f"{spec['key']}.json", spec["config"], spec.get("dataset_sha256"))
         if result is not None:
             cells.setdefault((spec["task"], spec["kind"], spec["method"]), []).append(result)
     return cells
+
+
+def run_dataset_sha256(folder: Path) -> str | None:
+    """The dataset checksum a run folder's ``config.json`` records (``None``: no config, or an older example's)."""
+    try:
+        value = json.loads((folder / "config.json").read_text()).get("dataset_sha256")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return value if isinstance(value, str) else None
 
 
 def running_curves(units: list[dict[str, Any]], out: Path) -> dict[tuple[str, str, str], list[dict[str, Any]]]:
@@ -313,12 +341,16 @@ def running_curves(units: list[dict[str, Any]], out: Path) -> dict[tuple[str, st
     before a kill are kept; a resume redoes only what follows its last one), as ``{"seed", "curve"}`` per unit."""
     cells: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for spec in units:
-        if read_unit(out / "units" / f"{spec['key']}.json", spec["config"]) is not None:
+        if read_unit(out / "units" / f"{spec['key']}.json", spec["config"], spec.get("dataset_sha256")) is not None:
             continue
+        folder = run_folder(out, spec["key"])
         try:
-            lines = read_metrics(run_folder(out, spec["key"]))
+            lines = read_metrics(folder)
         except (OSError, ValueError):  # a line torn by a kill: no curve to show yet
             continue
+        trained_on = run_dataset_sha256(folder)
+        if trained_on is not None and spec.get("dataset_sha256") not in (None, trained_on):
+            continue  # a run on another content of the dataset: it starts over when its unit runs
         curve = [line for line in lines if isinstance(line, dict) and "step" in line and "success_rate" in line]
         if curve:
             cells.setdefault((spec["task"], spec["kind"], spec["method"]), []).append({"seed": spec["seed"], "curve": curve})
@@ -571,8 +603,13 @@ def run(argv: list[str]) -> int:
 
         check_address(args.ray)
     paths = {(t, k): dataset_path(t, k, args) for t in tasks for k in kinds}  # refuses missing tasks and datasets
+    if not args.report_only and args.dataset_dir is None:  # up to date before deciding what is done
+        for (t, k), path in paths.items():
+            build_dataset(f"{t}-{k}", path)
+    digests = {tk: dataset_sha256(path) for tk, path in paths.items()}
     units = [{"key": unit_key(t, k, m, s, args.protocol, config), "task": t, "kind": k, "method": m, "seed": s,
-              "protocol": args.protocol, "config": config, "dataset": str(paths[(t, k)])}
+              "protocol": args.protocol, "config": config, "dataset": str(paths[(t, k)]),
+              "dataset_sha256": digests[(t, k)]}
              for t in tasks for k in kinds for m in methods for s in seeds]
     for u in units:
         u["run_dir"] = str(run_folder(args.out, u["key"]))
@@ -580,11 +617,13 @@ def run(argv: list[str]) -> int:
     (args.out / "units").mkdir(parents=True, exist_ok=True)
     failed: list[str] = []
     if not args.report_only:
-        todo = [u for u in units if read_unit(args.out / "units" / f"{u['key']}.json", config) is None]
+        todo = [u for u in units if read_unit(args.out / "units" / f"{u['key']}.json", config, u["dataset_sha256"]) is None]
+        stale = [u["key"] for u in todo if read_unit(args.out / "units" / f"{u['key']}.json", config) is not None]
         print(f"{len(units)} units: {len(units) - len(todo)} finished, {len(todo)} to run", flush=True)
+        if stale:
+            print(f"{len(stale)} of them finished on another content of their dataset (rebuilt since): "
+                  f"{', '.join(stale)}", flush=True)
         for t, k in dict.fromkeys((u["task"], u["kind"]) for u in todo):
-            if args.dataset_dir is None:
-                build_dataset(f"{t}-{k}", paths[(t, k)])
             check_dataset(paths[(t, k)], {u["method"] for u in todo if (u["task"], u["kind"]) == (t, k)})
         if todo:
             failed = execute(todo, args)

@@ -26,7 +26,9 @@ and the script's own plain values (CPL's ``switched``: which optimizer is live).
 (:meth:`Run.restore`) loads it back, drops the ``metrics.jsonl`` lines after its step and goes
 on from the next step; the run then ends bit for bit where an uninterrupted one does (the same
 batches, the same updates). It refuses, with one ``error:`` line, a folder without a resume
-state and one whose ``config.json`` holds other arguments. The file is read with
+state, one whose ``config.json`` holds other arguments, and one trained on another dataset: the
+dataset's ``content_sha256`` is part of ``config.json``, so a dataset rebuilt at the same path
+(a retrained zoo) is never continued from a state trained on the old one. The file is read with
 ``torch.load(..., weights_only=True)``: dicts, lists, numbers, strings and tensors only.
 
 Evaluation (:func:`evaluate`) runs ``--eval-envs`` environments side by side, the actor on the
@@ -63,6 +65,7 @@ import torch.nn as nn
 RESUME_STATE = "resume.pt"  # the resume state under --out, rewritten at every evaluation
 RESUME_FORMAT = 1  # layout of that file (Run.save)
 UNCHECKED = ("resume", "out")  # arguments a resumed run may give differently (the folder may have moved)
+DATASET_ID = "dataset_sha256"  # config.json's field naming the dataset's content (checked apart from the arguments)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -448,16 +451,28 @@ def describe(result: dict) -> str:
     return text
 
 
-def run_config(args: Any, obs_dim: int, act_dim: int) -> dict:
-    """What ``config.json`` holds: the arguments (``dataclasses.asdict``) and the observation and action sizes."""
-    return {**dataclasses.asdict(args), "obs_dim": obs_dim, "act_dim": act_dim}
+def run_config(args: Any, obs_dim: int, act_dim: int, dataset_sha256: str | None = None) -> dict:
+    """What ``config.json`` holds: the arguments (``dataclasses.asdict``), the observation and action sizes and
+    the dataset's ``content_sha256`` (``None``: not known)."""
+    return {**dataclasses.asdict(args), "obs_dim": obs_dim, "act_dim": act_dim, DATASET_ID: dataset_sha256}
+
+
+def dataset_sha256(ds: Any) -> str | None:
+    """The loaded dataset's ``content_sha256`` attribute (the checksum of all its arrays), ``None`` if it has none."""
+    value = getattr(ds, "attrs", {}).get("content_sha256")
+    return str(value) if value else None
 
 
 def config_differences(stored: dict, given: dict) -> list[str]:
     """``--name STORED (given GIVEN)`` for every argument where two configurations differ, :data:`UNCHECKED` left out."""
-    names = [k for k in dict.fromkeys([*stored, *given]) if k not in UNCHECKED]
+    names = [k for k in dict.fromkeys([*stored, *given]) if k not in UNCHECKED and k != DATASET_ID]
     return [f"--{k.replace('_', '-')} {stored.get(k, 'unset')} (given {given.get(k, 'unset')})"
             for k in names if stored.get(k) != given.get(k)]
+
+
+def short_sha(value: str | None) -> str:
+    """The first 12 hex digits of a checksum, or ``none`` (a run or dataset that recorded none)."""
+    return value[:12] if value else "none"
 
 
 def read_resume_state(out: str | Path) -> dict | None:
@@ -491,10 +506,10 @@ class Run:
     from (``step`` and the script's own, ``{}`` for a fresh run).
     """
 
-    def __init__(self, out: str, args: Any, obs_dim: int, act_dim: int) -> None:
+    def __init__(self, out: str, args: Any, obs_dim: int, act_dim: int, dataset_sha256: str | None = None) -> None:
         self.out = Path(out) if out else None
         self.args = args
-        self.config = run_config(args, obs_dim, act_dim)
+        self.config = run_config(args, obs_dim, act_dim, dataset_sha256)
         self.start, self.cpu_start = time.perf_counter(), time.process_time()
         self.eval_seconds = self.eval_cpu_seconds = 0.0  # evaluation time, left out of the training rates
         self.data_rate: float | None = None  # success rate of the dataset's episodes, found at the first evaluation
@@ -526,6 +541,10 @@ class Run:
         except (OSError, ValueError):
             fail(f"--resume: {self.out / 'config.json'} is missing or unreadable — run without --resume to start over")
         for where, config in (("config.json", stored), (RESUME_STATE, json.loads(state["config"]))):
+            if config.get(DATASET_ID) != self.config[DATASET_ID]:  # same path, other content: a rebuilt dataset
+                fail(f"--resume: the run in {self.out} ({where}) was trained on another dataset (content_sha256 "
+                     f"{short_sha(config.get(DATASET_ID))}, {self.args.dataset} has {short_sha(self.config[DATASET_ID])})"
+                     " — run without --resume to start over on this one")
             differences = config_differences(config, self.config)
             if differences:
                 fail(f"--resume: the run in {self.out} ({where}) has other arguments: {'; '.join(differences)} — "

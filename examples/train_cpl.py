@@ -93,7 +93,7 @@ def main() -> None:
         log_prob = actor.log_prob(obs, unit_act)  # one actor forward for the whole batch
         return log_prob, args.alpha * (discount * log_prob).sum(-1)
 
-    run = common.Run(args.out, args, obs_dim, act_dim)  # --resume: the state of the last evaluation in --out
+    run = common.Run(args.out, args, obs_dim, act_dim, common.dataset_sha256(ds))  # --resume: the last evaluation's state
     if run.resumed.get("switched"):  # resumed after the switch: the preference loss's optimizer is the live one
         optim, schedule = common.make_optimizer(actor, args.lr, warmup=common.preference_warmup(args))
         switched = True

@@ -155,7 +155,7 @@ def main() -> None:
     networks = {"actor": actor, "reward": reward, "critic": critic, "value": value, "target": target,
                 "optim_actor": optim_actor, "schedule_actor": schedule_actor, "optim_reward": optim_reward,
                 "optim_critic": optim_critic, "optim_value": optim_value}  # what a resumed run continues from
-    run = common.Run(args.out, args, obs_dim, act_dim)  # --resume: the state of the last evaluation in --out
+    run = common.Run(args.out, args, obs_dim, act_dim, common.dataset_sha256(ds))  # --resume: the last evaluation's state
     start = run.restore(rng, **networks)  # 0 unless resumed
     for step in range(start + 1, args.steps + 1):
         b = ds.get_batch(train_pairs[rng.integers(0, len(train_pairs), size=args.batch_size)], FIELDS)

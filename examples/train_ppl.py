@@ -148,7 +148,7 @@ def main() -> None:
         score = args.alpha * (discount * (log_prob - args.kl_weight * kl @ weights)).sum(-1)
         return log_prob, kl, score
 
-    run = common.Run(args.out, args, obs_dim, act_dim)  # --resume: the state of the last evaluation in --out
+    run = common.Run(args.out, args, obs_dim, act_dim, common.dataset_sha256(ds))  # --resume: the last evaluation's state
     if run.resumed.get("switched"):  # resumed after the switch: the preference loss's optimizer is the live one
         optim, schedule = common.make_optimizer(actor, args.lr, warmup=common.preference_warmup(args))
         switched = True

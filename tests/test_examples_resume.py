@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -183,6 +185,38 @@ def test_save_and_restore_round_trip_rngs_counters_and_values(tmp_path, capsys):
     common.Run(args.out, dataclasses.replace(args, steps=30), obs_dim=3, act_dim=2)
     assert common.saved_step(tmp_path / "run") is None and (tmp_path / "run" / "metrics.jsonl").read_text() == ""
     assert "held a resume state at step 10; starting over" in capsys.readouterr().out
+
+
+@pytest.mark.slow  # trains an example
+def test_resume_refuses_a_run_trained_on_another_content_of_its_dataset(dataset, tmp_path, monkeypatch, capsys):
+    """The dataset rebuilt at the same path (a retrained zoo): the state trained on the old one is not continued."""
+    import h5py
+
+    path = tmp_path / "dataset.h5"
+    shutil.copyfile(dataset, path)
+    out = tmp_path / "run"
+    base = ["--dataset", str(path), "--steps", "8", "--eval-every", "4", "--batch-size", "8", "--hidden", "16",
+            "--eval-episodes", "0", "--out", str(out)]
+    train(monkeypatch, "train_cpl", base, kill_at=4)
+    with h5py.File(dataset, "r") as f:
+        old = f.attrs["content_sha256"]
+    assert json.loads((out / "config.json").read_text())["dataset_sha256"] == old
+    other = write_dataset_files(tmp_path / "other", length=8, n_segments=16, seed=5)  # same shapes, other values
+    export_hdf5(ExportConfig(), other.labels_path, tmp_path / "other.h5")
+    os.replace(tmp_path / "other.h5", path)
+    with h5py.File(path, "r") as f:
+        new = f.attrs["content_sha256"]
+    assert new != old
+    capsys.readouterr()
+    module = load_example("train_cpl")
+    monkeypatch.setattr(sys, "argv", ["train_cpl", *base, "--resume"])
+    with pytest.raises(SystemExit) as exit_info:
+        module.main()
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"error: --resume: the run in {out} (config.json) was trained on another dataset (content_sha256 {old[:12]}, "
+        f"{path} has {new[:12]}) — run without --resume to start over on this one"]
+    assert [m["step"] for m in metrics(out)] == [4] and common_step(out) == 4  # refused before anything was touched
 
 
 @pytest.mark.slow  # trains an example

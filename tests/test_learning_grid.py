@@ -90,6 +90,15 @@ def test_rerun_skips_finished_units_and_redoes_a_half_written_one(dataset_dir, t
     assert json.loads(torn.read_text())["complete"] is True  # redone
     third = grid(*args)
     assert "2 units: 2 finished, 0 to run" in third.stdout and "running" not in third.stdout
+    assert json.loads(done.read_text())["dataset_sha256"] == bench_learning.dataset_sha256(
+        dataset_dir / "pendulum-homogeneous-dense" / "dataset.h5")
+    # a result trained on another content of its dataset (the dataset rebuilt since): run again
+    done.write_text(json.dumps({**json.loads(done.read_text()), "dataset_sha256": "0" * 64}))
+    fourth = grid(*args)
+    assert fourth.returncode == 0, fourth.stderr
+    assert "2 units: 1 finished, 1 to run" in fourth.stdout
+    assert f"1 of them finished on another content of their dataset (rebuilt since): {done.stem}" in fourth.stdout
+    assert json.loads(done.read_text())["dataset_sha256"] != "0" * 64
     # a different length is another unit (its key carries the configuration's hash), not a finished one
     longer = grid(*[a if a != "4" else "6" for a in args], "--report-only")
     assert longer.returncode == 0 and "units: 0 of 2 finished" in longer.stdout
@@ -107,6 +116,23 @@ def test_read_unit_refuses_half_written_incomplete_and_other_configs(tmp_path):
     path.write_text(json.dumps(good))
     assert bench_learning.read_unit(path, config) == good
     assert bench_learning.read_unit(path, {**config, "steps": 11}) is None
+    # trained on one content of its dataset: refused once the dataset holds another (a rebuilt zoo's)
+    path.write_text(json.dumps({**good, "dataset_sha256": "aa" * 32}))
+    assert bench_learning.read_unit(path, config, "aa" * 32)["dataset_sha256"] == "aa" * 32
+    assert bench_learning.read_unit(path, config, "bb" * 32) is None
+    assert bench_learning.read_unit(path, config) is not None  # no dataset to check against (deleted): as it is
+
+
+def test_dataset_sha256_reads_the_files_content_checksum(dataset_dir, tmp_path):
+    import h5py
+
+    path = dataset_dir / "pendulum-homogeneous-dense" / "dataset.h5"
+    with h5py.File(path, "r") as f:
+        want = f.attrs["content_sha256"]
+    assert len(want) == 64 and bench_learning.dataset_sha256(path) == want
+    assert bench_learning.dataset_sha256(tmp_path / "missing.h5") is None
+    (tmp_path / "junk.h5").write_bytes(b"not hdf5")
+    assert bench_learning.dataset_sha256(tmp_path / "junk.h5") is None
 
 
 def test_protocol_resolution_and_unit_keys():
@@ -164,24 +190,27 @@ def test_bad_input_is_one_error_line_and_exit_2(dataset_dir, tmp_path, capsys, a
 def test_report_only_assembles_the_table_from_unit_files(dataset_dir, tmp_path):
     out = tmp_path / "grid"
     config = bench_learning.resolve_config("cpu", {"steps": 4})
+    digest = bench_learning.dataset_sha256(dataset_dir / "pendulum-homogeneous-dense" / "dataset.h5")
     (out / "units").mkdir(parents=True)
-    for seed, success in ((0, 0.5), (1, 1.0)):
+    for seed, success in ((0, 0.5), (1, 1.0), (2, 0.0)):
         key = bench_learning.unit_key("pendulum", "homogeneous-dense", "cpl", seed, "cpu", config)
         curve = [{"step": 2, "success_rate": 0.0}, {"step": 4, "success_rate": success}]
         bench_learning.write_unit(out / "units" / f"{key}.json", {
             "complete": True, "version": bench_learning.UNIT_VERSION, "config": config, "seed": seed, "curve": curve,
+            "dataset_sha256": digest if seed < 2 else "0" * 64,  # seed 2: trained on an older build, not counted
             "final": {"success_rate": success, "success_vs_data": success / 0.8, "normalized_score": None,
                       "env_seeds_from": 20_000 + seed if seed == 0 else None},  # seed 1: a unit without held-out final
             "timing": {"wall_s": 10.0, "train_steps_per_cpu_s": 20.0}})
     results = tmp_path / "LEARNING.md"
     results.write_text("# Learning\n\nintro\n<!-- grid:begin -->\nold\n<!-- grid:end -->\nafter\n")
     code = bench_learning.main(["--tasks", "pendulum", "--datasets", "homogeneous-dense", "--methods", "cpl,ppl",
-                                "--seeds", "0,1", "--steps", "4", "--dataset-dir", str(dataset_dir), "--out", str(out),
+                                "--seeds", "0,1,2", "--steps", "4", "--dataset-dir", str(dataset_dir), "--out", str(out),
                                 "--results", str(results), "--report-only"])
     assert code == 0
     table = (out / "TABLE.md").read_text()
     # mean ± population std of 0.5 and 1.0, marked: one of them is no held-out final evaluation; PPL has no unit
-    assert "| pendulum | homogeneous-dense | 0.75 ± 0.25 † | not found | — | not found |" in table
+    assert "units: 2 of 6 finished" in table  # CPL seeds 0 and 1; seed 2's dataset has changed since, PPL none
+    assert "| pendulum | homogeneous-dense | 0.75 ± 0.25 (n=2) † | not found | — | not found |" in table
     assert "† the last periodic evaluation, not a held-out final one" in table
     assert "| pendulum | homogeneous-dense | 0.80 | 0.94 ± 0.31 | — |" in table  # data's success 0.8, ratio 0.625 / 1.25
     assert "CPL 10 s per unit, 50 CPU s / 1k steps" in table
@@ -296,7 +325,7 @@ def test_a_unit_whose_run_folder_is_in_use_is_refused_without_running(tmp_path):
     config = bench_learning.resolve_config("cpu", {"steps": 4})
     folder = bench_learning.run_folder(tmp_path, "u")
     spec = {"key": "u", "task": "pendulum", "kind": "homogeneous-dense", "method": "cpl", "seed": 0, "protocol": "cpu",
-            "config": config, "dataset": str(tmp_path / "missing.h5"), "run_dir": str(folder)}
+            "config": config, "dataset": str(tmp_path / "missing.h5"), "dataset_sha256": None, "run_dir": str(folder)}
     assert folder == (tmp_path / "units" / "u.run").resolve()
     folder.mkdir(parents=True)
     with output_lock(folder / "unit"):  # another driver's worker runs this unit now
