@@ -169,6 +169,17 @@ def test_evaluation_schedule_does_not_change_training(tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
+def test_dense_checkpoints_are_saved_up_to_dense_until_only(tmp_path):
+    base = dict(TINY, steps=1000, checkpoint_every=10_000, milestones=(-5000.0,), dense_every=100)
+    train_oracle(TrainConfig(**{**base, "dense_until": 600}), tmp_path / "window")
+    steps = [cp["step"] for cp in read_run(tmp_path / "window")["checkpoints"]]
+    assert steps == [100, 200, 300, 400, 500, 600, 1000]  # 500 and 1000 are evaluations, the rest dense
+    train_oracle(TrainConfig(**base), tmp_path / "whole")
+    assert [cp["step"] for cp in read_run(tmp_path / "whole")["checkpoints"]] == list(range(100, 1001, 100))
+    with pytest.raises(PplkitError, match="dense-until"):
+        TrainConfig(**{**base, "dense_until": 0})
+
+
 def test_training_writes_nothing_outside_its_run_folder(tmp_path, monkeypatch):
     """SB3's default logger would make an empty ``SB3-<time>`` folder in the temp directory per run."""
     import tempfile

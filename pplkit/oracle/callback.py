@@ -43,6 +43,8 @@ def make_callback(run: TrainingRun) -> Any:
             self._next_progress = after(run.progress_every)
             self._next_eval = after(c.eval_every)
             self._next_dense = after(run.dense_every)
+            if c.dense_until is not None and self._next_dense > c.dense_until:  # past the window: none more
+                self._next_dense = c.steps + 1
             self._next_ckpt = after(c.checkpoint_every)
             self._next = min(self._next_progress, self._next_eval, self._next_dense, self._next_ckpt)
 

@@ -93,6 +93,9 @@ class TrainConfig(CheckedConfig):
         dense_every: steps between extra checkpoints saved without evaluation, screened
             only where the learning curve jumps over a target; ``None`` = eval_every // 2 on
             envs with success, 0 = none.
+        dense_until: the last step at which a dense checkpoint is saved (``None`` = the whole
+            run). Sub-bar milestones are crossed early; past them dense checkpoints only fill
+            the disk (3.5 MB each: every 10 steps over 50,000 steps is 17 GB).
         early_stop: stop once a checkpoint's confirmed success reaches ``oracle_bar`` plus two
             standard errors (:func:`pplkit.oracle.milestones.stop_level`; envs with success; the
             steps budget is then an upper bound).
@@ -159,6 +162,9 @@ class TrainConfig(CheckedConfig):
     dense_every: int | None = option(
         None, help="Steps between extra checkpoints, screened only where success jumps over a target [eval-every/2; "
                    "0 = none].", low=0, hint="0 turns dense checkpoints off")
+    dense_until: int | None = option(
+        None, help="The last step at which a dense checkpoint is saved [the whole run].", low=1,
+        hint="give a step, or leave it out for the whole run")
     early_stop: bool = option(True, help="Stop once a checkpoint confirms two standard errors over the oracle bar "
                                          "(default: stop).")
     min_steps: int = option(0, help="Steps to train before an early stop, so the oracle's critic matures [0].", low=0,
