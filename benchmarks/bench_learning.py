@@ -360,12 +360,13 @@ def running_curves(units: list[dict[str, Any]], out: Path) -> dict[tuple[str, st
 def curve_table(runs: list[dict[str, Any]], running: list[dict[str, Any]], bar: float = CONVERGED) -> str:
     """One cell's learning curve as markdown: per evaluation step, the success rate (mean ± std over the seeds
     evaluated there, and how many), success / data's and normalised return; then the first step, among those every
-    seed has reached, where the mean success / data's reaches ``bar``. ``running`` are units still training (their
-    curves so far), marked."""
+    seed has reached, where the mean success / data's reaches ``bar`` (or, where none does, the highest mean and its
+    step). ``running`` are units still training (their curves so far), marked."""
     curves = [(r["seed"], r["curve"], False) for r in runs] + [(r["seed"], r["curve"], True) for r in running]
     steps = sorted({line["step"] for _, curve, _ in curves for line in curve})
     rows = ["| step | success | seeds | success / data's | normalized return |", "|---|---|---|---|---|"]
     reached, every = None, None  # the verdict reads only steps every seed has reached: a mean of all of them
+    best: tuple[float, int] | None = None  # the highest mean success / data's among those steps, and its step
     for step in steps:
         at = [line for _, curve, _ in curves for line in curve if line["step"] == step]
         ratio = [line.get("success_vs_data") for line in at]
@@ -376,12 +377,15 @@ def curve_table(runs: list[dict[str, Any]], running: list[dict[str, Any]], bar: 
             every = step
             if reached is None and usable and float(np.mean(usable)) >= bar:
                 reached = step
+            if usable and (best is None or float(np.mean(usable)) > best[0]):
+                best = (float(np.mean(usable)), step)
     seeds = ", ".join(f"{seed}" + (f" (running: at step {curve[-1]['step']:,})" if live else "")
                       for seed, curve, live in sorted(curves, key=lambda c: c[0]))
     last = "any step" if every is None else f"step {every:,}" + (", the last one every seed has reached"
                                                                  if every != steps[-1] else "")
     verdict = (f"mean success / data's first reaches {bar:g} at step {reached:,}" if reached is not None
-               else f"mean success / data's has not reached {bar:g} by {last}")
+               else f"mean success / data's has not reached {bar:g} by {last}"
+               + (f" (highest: {best[0]:.2f} at step {best[1]:,})" if best is not None else ""))
     return f"seeds {seeds}; {verdict}.\n\n" + "\n".join(rows) + "\n"
 
 

@@ -124,12 +124,13 @@ class PreferenceArgs(RunArgs):
 # {cpl,sft,piql}.yaml in CPL's repository: 500k steps of 96 pairs, 200k of them cloning for CPL,
 # a 50k-step reward model for P-IQL, 512-wide layers, evaluation every 5k steps; 50 episodes here
 # where CPL ran 25). cpu: one core of this machine, CPL/PPL/SFT ≈ 70 CPU s per 1k steps at
-# batch 64 (benchmarks/LEARNING.md); its steps are what SFT on a homogeneous dataset needs to
-# reach 0.9× the data's success — set them from that measurement (the convergence curve).
+# batch 64 (benchmarks/LEARNING.md); its steps are read off the convergence curve there (SFT on
+# plate-slide-homogeneous-dense, 3 seeds): the step where the mean success is highest, 12,000
+# (0.85 of the data's: the 0.9 bar is not reached at any length up to 20,000, and later is lower).
 PROTOCOLS: dict[str, Protocol] = {
     "paper": Protocol(steps=500_000, batch_size=96, bc_steps=200_000, reward_steps=50_000, hidden=512,
                       eval_every=5_000, eval_episodes=50),
-    "cpu": Protocol(steps=10_000, batch_size=64, bc_steps=4_000, reward_steps=1_000, hidden=256,
+    "cpu": Protocol(steps=12_000, batch_size=64, bc_steps=4_000, reward_steps=1_000, hidden=256,
                     eval_every=1_000, eval_episodes=50),
 }
 

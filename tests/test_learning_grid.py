@@ -59,7 +59,9 @@ def test_grid_on_ray_local_runs_two_units_end_to_end(dataset_dir, tmp_path):
     for method in ("sft", "cpl"):
         unit = json.loads(unit_file(out, method, 0).read_text())
         assert unit["complete"] is True and unit["method"] == method and unit["seed"] == 0
-        assert unit["config"]["steps"] == 4 and unit["config"]["batch_size"] == 4 and unit["config"]["bc_steps"] == 2
+        cpu = bench_learning.resolve_config("cpu", {})  # --steps 4 alone: cloning keeps the preset's share of it
+        assert unit["config"]["steps"] == 4 and unit["config"]["batch_size"] == 4
+        assert unit["config"]["bc_steps"] == round(4 * cpu["bc_steps"] / cpu["steps"])
         assert [line["step"] for line in unit["curve"]] == [2, 4]  # the learning curve, every evaluation
         assert unit["final"]["episodes"] == 1 and unit["final"]["success_rate"] == 0.0  # Pendulum has no success
         # the final evaluation is the example's held-out one (seeds 20,000 + e), not its last periodic one
@@ -243,12 +245,12 @@ def test_curve_table_by_hand_with_a_unit_still_running():
     # step 4: two seeds, 0.5 and 1.0, ratio 0.625 and 1.25: a mean of 0.94 — but seed 2 has not reached it,
     # so the verdict reads step 2 only
     assert text.startswith("seeds 0, 1, 2 (running: at step 2); mean success / data's has not reached 0.9 by step 2, "
-                           "the last one every seed has reached.")
+                           "the last one every seed has reached (highest: 0.50 at step 2).")
     assert "| 2 | 0.40 ± 0.33 | 3 | 0.50 ± 0.41 | — |" in text
     assert "| 4 | 0.75 ± 0.25 | 2 | 0.94 ± 0.31 | — |" in text
     # the finished seeds alone: step 4 is every seed's, its mean ratio 0.94 the first at or above 0.9
     assert bench_learning.curve_table(done, []).startswith("seeds 0, 1; mean success / data's first reaches 0.9 at step 4.")
-    assert "has not reached 0.95 by step 4." in bench_learning.curve_table(done, [], bar=0.95)
+    assert "has not reached 0.95 by step 4 (highest: 0.94 at step 4)." in bench_learning.curve_table(done, [], bar=0.95)
 
 
 def test_running_curves_read_the_run_folders_of_units_without_a_result(tmp_path):
