@@ -97,6 +97,10 @@ LABELS = {"sft": "SFT", "piql": "P-IQL", "cpl": "CPL", "ppl": "PPL"}
 GRIDS = ("paper",)
 SEEDS = (0, 1, 2)
 UNIT_VERSION = 1
+# The numbers of the configuration each method's example reads: a unit's config (and key) holds only these, so a
+# change to P-IQL's reward-model steps leaves SFT's, CPL's and PPL's units finished, and the other way round.
+SHARED_FIELDS = ("steps", "batch_size", "hidden", "eval_every", "eval_episodes")
+METHOD_FIELDS = {"sft": ("bc_steps",), "piql": ("reward_steps",), "cpl": ("bc_steps",), "ppl": ("bc_steps",)}
 CONVERGED = 0.9  # a method has converged on a dataset once its success reaches this share of the data's own
 RESUME_STATE = "resume.pt"  # examples/common.py's resume state in a unit's run folder, removed once its result is written
 # PPL's Table 2 ("Success rates of all methods across six tasks on the Meta World benchmark on
@@ -149,11 +153,17 @@ def resolve_config(protocol: str, overrides: dict[str, int | None]) -> dict[str,
     return config
 
 
+def method_config(config: dict[str, int], method: str) -> dict[str, int]:
+    """The numbers of ``config`` that ``method``'s example reads (:data:`SHARED_FIELDS` and its own)."""
+    return {k: config[k] for k in (*SHARED_FIELDS, *METHOD_FIELDS[method])}
+
+
 def unit_key(task: str, kind: str, method: str, seed: int, protocol: str, config: dict[str, int]) -> str:
-    """``TASK-KIND-METHOD-seedS-PROTOCOL``, plus a hash of the numbers where they are not the preset's."""
+    """``TASK-KIND-METHOD-seedS-PROTOCOL``, plus a hash of the method's numbers where they are not the preset's."""
     key = f"{task}-{kind}-{method}-seed{seed}-{protocol}"
-    if config != dataclasses.asdict(_common().PROTOCOLS[protocol]):
-        key += "-" + hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:8]
+    own = method_config(config, method)
+    if own != method_config(dataclasses.asdict(_common().PROTOCOLS[protocol]), method):
+        key += "-" + hashlib.sha256(json.dumps(own, sort_keys=True).encode()).hexdigest()[:8]
     return key
 
 
@@ -236,8 +246,9 @@ def read_unit(path: Path, config: dict[str, int] | None = None, dataset_sha256: 
         return None
     if not isinstance(result, dict) or result.get("complete") is not True or result.get("version") != UNIT_VERSION:
         return None
-    if config is not None and result.get("config") != config:
-        return None
+    stored = result.get("config")
+    if config is not None and not (isinstance(stored, dict) and {k: stored.get(k) for k in config} == config):
+        return None  # numbers of another configuration (numbers the method does not read are not compared)
     if dataset_sha256 is not None and result.get("dataset_sha256") != dataset_sha256:
         return None
     return result
@@ -486,9 +497,12 @@ def report(units: list[dict[str, Any]], args: argparse.Namespace, sel: dict[str,
     done = sum(len(v) for v in cells.values())
     png = args.out / f"LEARNING-{args.section}.png"
     plot(cells, sel["tasks"], sel["kinds"], sel["methods"], png, config["bc_steps"])
+    cloners = "/".join(LABELS[m] for m in ("cpl", "ppl", "sft") if m in sel["methods"])
+    verb = "clone" if "/" in cloners else "clones"
+    phases = ([f"{cloners} {verb} the data for the first {config['bc_steps']:,}"] if cloners else []) + (
+        [f"P-IQL fits its reward model for the first {config['reward_steps']:,}"] if "piql" in sel["methods"] else [])
     sizes = (f"protocol {args.protocol}: {config['steps']:,} steps of {config['batch_size']} pairs "
-             f"(CPL/PPL/SFT clone the data for the first {config['bc_steps']:,}; P-IQL fits its reward model for "
-             f"the first {config['reward_steps']:,}), layers of {config['hidden']}, success over "
+             f"({'; '.join(phases)}), layers of {config['hidden']}, success over "
              f"{config['eval_episodes']} episodes every {config['eval_every']:,} steps; seeds {sel['seeds']}; "
              f"mean ± std over seeds of the final evaluation, on {config['eval_episodes']} episodes no periodic "
              f"evaluation played")
@@ -612,7 +626,7 @@ def run(argv: list[str]) -> int:
             build_dataset(f"{t}-{k}", path)
     digests = {tk: dataset_sha256(path) for tk, path in paths.items()}
     units = [{"key": unit_key(t, k, m, s, args.protocol, config), "task": t, "kind": k, "method": m, "seed": s,
-              "protocol": args.protocol, "config": config, "dataset": str(paths[(t, k)]),
+              "protocol": args.protocol, "config": method_config(config, m), "dataset": str(paths[(t, k)]),
               "dataset_sha256": digests[(t, k)]}
              for t in tasks for k in kinds for m in methods for s in seeds]
     for u in units:
@@ -621,8 +635,9 @@ def run(argv: list[str]) -> int:
     (args.out / "units").mkdir(parents=True, exist_ok=True)
     failed: list[str] = []
     if not args.report_only:
-        todo = [u for u in units if read_unit(args.out / "units" / f"{u['key']}.json", config, u["dataset_sha256"]) is None]
-        stale = [u["key"] for u in todo if read_unit(args.out / "units" / f"{u['key']}.json", config) is not None]
+        todo = [u for u in units
+                if read_unit(args.out / "units" / f"{u['key']}.json", u["config"], u["dataset_sha256"]) is None]
+        stale = [u["key"] for u in todo if read_unit(args.out / "units" / f"{u['key']}.json", u["config"]) is not None]
         print(f"{len(units)} units: {len(units) - len(todo)} finished, {len(todo)} to run", flush=True)
         if stale:
             print(f"{len(stale)} of them finished on another content of their dataset (rebuilt since): "

@@ -118,6 +118,11 @@ def test_read_unit_refuses_half_written_incomplete_and_other_configs(tmp_path):
     path.write_text(json.dumps(good))
     assert bench_learning.read_unit(path, config) == good
     assert bench_learning.read_unit(path, {**config, "steps": 11}) is None
+    # a unit's config compares on the numbers its method reads; others the file holds are not compared
+    assert bench_learning.read_unit(path, bench_learning.method_config(config, "sft")) == good
+    path.write_text(json.dumps({**good, "config": bench_learning.method_config(config, "sft")}))
+    assert bench_learning.read_unit(path, config) is None  # the file lacks a number asked for
+    path.write_text(json.dumps(good))
     # trained on one content of its dataset: refused once the dataset holds another (a rebuilt zoo's)
     path.write_text(json.dumps({**good, "dataset_sha256": "aa" * 32}))
     assert bench_learning.read_unit(path, config, "aa" * 32)["dataset_sha256"] == "aa" * 32
@@ -148,6 +153,15 @@ def test_protocol_resolution_and_unit_keys():
         "drawer-open-homogeneous-dense-ppl-seed2-paper"
     key = bench_learning.unit_key("drawer-open", "homogeneous-dense", "ppl", 2, "paper", short)
     assert key.startswith("drawer-open-homogeneous-dense-ppl-seed2-paper-") and len(key.rsplit("-", 1)[1]) == 8
+    # a unit's config and key hold the numbers its example reads: P-IQL's reward-model steps are not PPL's
+    assert bench_learning.method_config(paper, "ppl") == {"steps": 500_000, "batch_size": 96, "hidden": 512,
+                                                           "eval_every": 5_000, "eval_episodes": 50, "bc_steps": 200_000}
+    assert "bc_steps" not in bench_learning.method_config(paper, "piql")
+    other_reward = {**paper, "reward_steps": 7}
+    assert bench_learning.unit_key("drawer-open", "homogeneous-dense", "ppl", 2, "paper", other_reward) == \
+        "drawer-open-homogeneous-dense-ppl-seed2-paper"
+    assert bench_learning.unit_key("drawer-open", "homogeneous-dense", "piql", 2, "paper", other_reward) != \
+        "drawer-open-homogeneous-dense-piql-seed2-paper"
 
 
 def test_unit_command_gives_every_number_explicitly():
