@@ -256,15 +256,11 @@ def read_unit(path: Path, config: dict[str, int] | None = None, dataset_sha256: 
 
 def dataset_sha256(path: Path) -> str | None:
     """The ``content_sha256`` attribute of a dataset file (what its units were trained on); ``None`` if the file is
-    not there or not readable (a report of units whose dataset was deleted: their results are taken as they are)."""
-    import h5py
+    not there or not readable (a report of units whose dataset was deleted: their results are taken as they are).
+    The same reader as ``pplkit build``'s up-to-date check."""
+    from pplkit.build.builder import content_checksum
 
-    try:
-        with h5py.File(path, "r") as f:
-            value = f.attrs.get("content_sha256")
-    except OSError:
-        return None
-    return value.decode() if isinstance(value, bytes) else (str(value) if value is not None else None)
+    return content_checksum(path)
 
 
 def write_unit(path: Path, result: dict[str, Any]) -> None:
